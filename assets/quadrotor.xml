@@ -1,0 +1,37 @@
+<!--
+  Planar quadrotor (Eq. 10 of the MBB appendix): slide x, slide z and pitch hinge on one body whose
+  inertial is exactly m and I_yy; joint damping realises the drag terms C_D^v (slides) and C_D^psi
+  (hinge). Two thrusters at -l and +l along body x push along body +z: thrust1 at -l gives +y torque,
+  so omega_dot = (l (F1 - F2) - C_D^psi omega) / I_yy as in the paper.
+  Mass, inertia, arm length, drag and thrust range are overwritten from the task file by
+  mbb_suite.scene; the numbers below are the defaults of DECISIONS D3.
+  Collision bits: hazards (walls, ground, ceiling, obstacles) have conaffinity=2; robot geoms contype=2.
+-->
+<mujoco model="quadrotor">
+  <include file="materials.xml"/>
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.005" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="robot" pos="0 0 0">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.25"/>
+      <joint name="z" type="slide" axis="0 0 1" damping="0.25"/>
+      <joint name="pitch" type="hinge" axis="0 1 0" damping="0.02255"/>
+      <inertial pos="0 0 0" mass="1.25" diaginertia="0.125 0.125 0.125"/>
+      <geom name="frame" type="box" size="0.3 0.04 0.02" material="robot" contype="2" conaffinity="0" group="2"/>
+      <geom name="rotor1" type="cylinder" size="0.06 0.01" pos="-0.3 0 0.03" material="robot_dark"
+            contype="2" conaffinity="0" group="2"/>
+      <geom name="rotor2" type="cylinder" size="0.06 0.01" pos="0.3 0 0.03" material="robot_dark"
+            contype="2" conaffinity="0" group="2"/>
+      <site name="thrust1" pos="-0.3 0 0.03" size="0.01"/>
+      <site name="thrust2" pos="0.3 0 0.03" size="0.01"/>
+      <site name="lidar" pos="0 0 0" size="0.02"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="thrust1" site="thrust1" gear="0 0 1 0 0 0" ctrlrange="5 11"/>
+    <motor name="thrust2" site="thrust2" gear="0 0 1 0 0 0" ctrlrange="5 11"/>
+  </actuator>
+  <sensor>
+    <contact name="hazard" subtree1="robot" data="found" num="1"/>
+  </sensor>
+</mujoco>

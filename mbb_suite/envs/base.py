@@ -1,0 +1,205 @@
+"""The MuJoCo environment shared by every task; robot-specific parts live in the subclasses."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from mbb_suite import scene
+from mbb_suite import task as task_lib
+
+EVENTS = ("none", "goal", "collision", "tilt", "trap", "timeout")
+
+
+class MBBEnv(gym.Env):
+    """Base class: one task file, one composed MuJoCo scene, sparse event rewards (DECISIONS D1-D5).
+
+    Subclasses define how the low-dimensional state is read from and written to ``MjData``, how a
+    physical action becomes actuator controls, and the directions of the range rays.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    default_task: str = ""
+
+    def __init__(self, task: "str | task_lib.Task | None" = None, render_mode: str | None = None,
+                 width: int = 480, height: int = 480):
+        self.task = task_lib.load(task if task is not None else self.default_task)
+        if self.task.robot.name != self.robot_name:
+            raise ValueError(f"{type(self).__name__} drives a {self.robot_name}, but task {self.task.name!r} "
+                             f"({self.task.path}) has robot kind {self.task.robot.name!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self._width, self._height = width, height
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.task.dt)}
+
+        self.model = scene.build_model(self.task)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._hazard_adr = int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "hazard")])
+        self._lidar_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
+        self._frame_skip = self.task.frame_skip
+
+        self._action_mid = 0.5 * (self.task.action_high + self.task.action_low)
+        self._action_half = 0.5 * (self.task.action_high - self.task.action_low)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        n_rays = len(self.task.ray_angles)
+        low = np.concatenate([self._state_low(), np.zeros(n_rays)]).astype(np.float32)
+        high = np.concatenate([self._state_high(), np.full(n_rays, self.task.max_range)]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+
+        self._ray_vec = np.zeros(3 * n_rays)
+        self._ray_geom = np.zeros(n_rays, dtype=np.int32)
+        self._ray_dist = np.zeros(n_rays)
+        self._n_rays = n_rays
+        self._steps = 0
+        self._renderer = None
+        self._started = False
+
+    # --- robot-specific hooks -------------------------------------------------------------------
+    robot_name: str = ""
+
+    def _state_low(self) -> np.ndarray: raise NotImplementedError
+    def _state_high(self) -> np.ndarray: raise NotImplementedError
+    def get_state(self) -> np.ndarray: raise NotImplementedError
+    def _write_state(self, state: np.ndarray) -> None: raise NotImplementedError
+    def _set_controls(self, physical_action: np.ndarray) -> None: raise NotImplementedError
+    def _ray_directions(self, state: np.ndarray, out: np.ndarray) -> None: raise NotImplementedError
+
+    # --- gymnasium API ----------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options:
+            state = self._check_state(options["state"])
+        else:
+            state = self.np_random.uniform(self.task.start_low, self.task.start_high)
+        self._place(state)
+        self._steps = 0
+        self._started = True
+        return self._observation(state), self._info(state, "none")
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        # Documented convention: finite actions outside [-1, 1] are clipped, like any actuator limit.
+        self._set_controls(self._action_mid + self._action_half * np.clip(a, -1.0, 1.0))
+
+        m, d, adr = self.model, self.data, self._hazard_adr
+        # Data is always forwarded at the current state (reset and the end of every step do it), so
+        # the first substep only needs the control-dependent half of mj_step.
+        mujoco.mj_step2(m, d)
+        collided = d.sensordata[adr] > 0
+        for _ in range(self._frame_skip - 1):
+            if collided:
+                break
+            mujoco.mj_step(m, d)
+            collided = d.sensordata[adr] > 0
+        mujoco.mj_forward(m, d)
+        collided = collided or d.sensordata[adr] > 0
+        self._steps += 1
+
+        state = self.get_state()
+        event = self._event(state, collided)
+        reward = 0.0 if event == "none" else self.task.rewards[event]
+        terminated = event != "none"
+        if terminated:
+            self._started = False
+        return self._observation(state), reward, terminated, False, self._info(state, event)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            raise ValueError(f"render() needs render_mode='rgb_array', this env has {self.render_mode!r}")
+        return self.render_frame()
+
+    def render_frame(self, camera: str = "overview") -> np.ndarray:
+        """An RGB frame ``(height, width, 3)`` of the current scene, whatever ``render_mode`` is."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self._height, self._width)
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # --- pieces -----------------------------------------------------------------------------------
+    def _event(self, state: np.ndarray, collided: bool) -> str:
+        task = self.task
+        if collided:
+            return "collision"
+        angle = state[task.robot.angle_index]
+        if task.tilt_angle is not None and abs(angle) > task.tilt_angle:
+            return "tilt"
+        position = state[list(task.robot.position_index)]
+        if task.goal.contains(position, angle):
+            return "goal"
+        if task.trap is not None and task.trap.contains(position, angle):
+            return "trap"
+        if self._steps >= task.max_steps:
+            return "timeout"
+        return "none"
+
+    def ray_distances(self) -> np.ndarray:
+        """Noise-free ranges of the rays from the current pose (one ``mj_multiRay`` call)."""
+        self._ray_directions(self.get_state(), self._ray_vec)
+        mujoco.mj_multiRay(self.model, self.data, self.data.site_xpos[self._lidar_site], self._ray_vec,
+                           scene.RAY_GROUPS, 1, -1, self._ray_geom, self._ray_dist, None, self._n_rays,
+                           self.task.max_range)
+        dist = self._ray_dist.copy()
+        dist[self._ray_geom < 0] = self.task.max_range   # nothing within range
+        return dist
+
+    def ray_origin(self) -> np.ndarray:
+        return self.data.site_xpos[self._lidar_site].copy()
+
+    def _observation(self, state: np.ndarray) -> np.ndarray:
+        rays = self.ray_distances()
+        if self.task.noise_std > 0:
+            # Noisy ranges stay physical: clipped to [0, max_range].
+            rays = np.clip(rays + self.np_random.normal(0.0, self.task.noise_std, rays.shape), 0.0, self.task.max_range)
+        obs = np.empty(self.observation_space.shape, dtype=np.float32)
+        obs[: len(state)] = state
+        obs[len(state):] = rays
+        return obs
+
+    def _info(self, state: np.ndarray, event: str) -> dict[str, Any]:
+        return {"state": state, "event": event, "is_success": event == "goal"}
+
+    def _check_state(self, state) -> np.ndarray:
+        s = np.asarray(state, dtype=np.float64)
+        dim = self.task.state_dim
+        names = ", ".join(self.task.robot.state_names)
+        if s.shape != (dim,):
+            raise ValueError(f"options['state'] must have shape ({dim},) = [{names}], got {s.shape}")
+        if not np.isfinite(s).all():
+            raise ValueError(f"options['state'] must be finite, got {s.tolist()}")
+        position = s[list(self.task.robot.position_index)]
+        if self.task.outside_arena(position):
+            raise ValueError(f"options['state'] {s.tolist()} lies outside the arena "
+                             f"{self.task.arena_low.tolist()}..{self.task.arena_high.tolist()}")
+        return s
+
+    def _place(self, state: np.ndarray) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self._write_state(state)
+        mujoco.mj_forward(self.model, self.data)
+        if self.data.sensordata[self._hazard_adr] > 0:
+            raise ValueError(f"state {state.tolist()} is in collision with {self._touching()}")
+
+    def _touching(self) -> str:
+        names = set()
+        for i in range(self.data.ncon):
+            for g in self.data.contact.geom[i]:
+                if self.model.geom_conaffinity[g] & scene.HAZARD_CONAFFINITY:
+                    names.add(mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g))
+        return ", ".join(sorted(names)) or "a hazard"

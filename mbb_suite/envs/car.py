@@ -1,0 +1,97 @@
+"""Differential-drive car task."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mbb_suite.envs.base import MBBEnv
+from mbb_suite.task import wrap_angle
+
+
+class CarEnv(MBBEnv):
+    """## Description
+    A differential-drive car (two driven wheels with velocity servos and two casters, like the
+    original TurtleBot) drives in a walled 9.8 m x 9.8 m square with six 0.7 m cubes and must reach
+    the disc of radius 1 around (3.5, 3.5) facing 110 deg +- 0.75 rad. The commanded (v, omega) become
+    wheel velocity targets; the 3-D Dubins car of ``mbb_suite.models`` approximates this system.
+    Every number comes from the task file (default ``tasks/car.toml``).
+
+    ## Action space
+    ``Box(-1, 1, (2,), float32)``, mapped linearly onto the task's physical ranges; finite values
+    outside [-1, 1] are clipped; NaN/inf or a wrong shape raise ``ValueError``.
+
+    | Num | Action | Physical range (default) | Unit |
+    |-----|--------|--------------------------|------|
+    | 0 | forward speed v | [-2, 2] | m/s |
+    | 1 | turn rate omega | [-2, 2] | rad/s |
+
+    ## Observation space
+    ``Box(float32, (11,))``.
+
+    | Num | Observation | Unit |
+    |-----|-------------|------|
+    | 0 | x (world) | m |
+    | 1 | y (world) | m |
+    | 2 | heading theta, wrapped to (-pi, pi] | rad |
+    | 3-10 | ranges d1..d8 of 8 horizontal rays at -78.83 .. 78.67 deg about the heading, capped at 30 | m |
+
+    Rays see walls and obstacles, never the robot or the markers.
+
+    ## Rewards and events (exclusive, the first that holds wins)
+    | Event | Condition | Reward |
+    |-------|-----------|--------|
+    | collision | MuJoCo contact between the chassis and a wall or cube | -400 |
+    | goal | ||(x, y) - (3.5, 3.5)|| <= 1 and |wrap(theta - 110 deg)| <= 0.75 | +1000 |
+    | timeout | 300 steps (15 s) | -400 |
+    | none | otherwise | 0 |
+
+    Every event ends the episode with ``terminated=True`` (the timeout is a scored outcome, D5).
+    ``info`` holds ``state`` (``[x, y, theta]``, float64), ``event`` and ``is_success``.
+
+    ## Starting state
+    Uniform over ``[start.low, start.high]`` of ``[x, y, theta]`` (default x in [-0.72, 0.28],
+    y in [-3.77, -2.77], theta in [0, pi]), at rest; or exactly ``options["state"]`` in
+    ``reset(options={"state": [x, y, theta]})`` (``ValueError`` outside the arena or in collision).
+
+    ## Arguments
+    ``gym.make("MBB/Car-v0", task="car" | path, render_mode=None | "rgb_array", width=480, height=480)``
+    """
+
+    robot_name = "car"
+    default_task = "car"
+
+    def __init__(self, task=None, render_mode=None, width=480, height=480):
+        super().__init__(task, render_mode, width, height)
+        p = self.task.params
+        self._half_track, self._wheel_radius = 0.5 * p["track_width"], p["wheel_radius"]
+        self._z_height = self.model.site_pos[self._lidar_site][2]
+
+    def _state_low(self):
+        return np.array([*self.task.arena_low, -np.pi])
+
+    def _state_high(self):
+        return np.array([*self.task.arena_high, np.pi])
+
+    def get_state(self) -> np.ndarray:
+        """``[x, y, theta]`` of the chassis, theta the yaw of its quaternion wrapped to (-pi, pi]."""
+        q = self.data.qpos
+        w, x, y, z = q[3], q[4], q[5], q[6]
+        theta = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return np.array([q[0], q[1], float(wrap_angle(theta))])
+
+    def _write_state(self, state):
+        x, y, theta = state
+        self.data.qpos[:7] = [x, y, 0.0, np.cos(0.5 * theta), 0.0, 0.0, np.sin(0.5 * theta)]
+
+    def _set_controls(self, physical_action):
+        v, omega = physical_action
+        spin = omega * self._half_track
+        self.data.ctrl[0] = (v - spin) / self._wheel_radius   # left wheel
+        self.data.ctrl[1] = (v + spin) / self._wheel_radius   # right wheel
+
+    def _ray_directions(self, state, out):
+        # Horizontal fan about the heading (a 2-D laser scan, whatever small roll/pitch the chassis has).
+        angles = state[2] + self.task.ray_angles
+        out[0::3] = np.cos(angles)
+        out[1::3] = np.sin(angles)
+        out[2::3] = 0.0
