@@ -22,6 +22,12 @@
             contype="2" conaffinity="0" group="2"/>
       <geom name="rotor2" type="cylinder" size="0.06 0.01" pos="0.3 0 0.03" material="robot_dark"
             contype="2" conaffinity="0" group="2"/>
+      <!-- Visual only: a body pod and motor housings, so the robot reads well in side views. -->
+      <geom name="pod" type="sphere" size="0.09" material="robot" contype="0" conaffinity="0" group="2" mass="0"/>
+      <geom name="motor1" type="capsule" size="0.035 0.04" pos="-0.3 0 0.0" material="robot_dark" contype="0"
+            conaffinity="0" group="2" mass="0"/>
+      <geom name="motor2" type="capsule" size="0.035 0.04" pos="0.3 0 0.0" material="robot_dark" contype="0"
+            conaffinity="0" group="2" mass="0"/>
       <site name="thrust1" pos="-0.3 0 0.03" size="0.01"/>
       <site name="thrust2" pos="0.3 0 0.03" size="0.01"/>
       <site name="lidar" pos="0 0 0" size="0.02"/>

@@ -68,7 +68,7 @@ def _cmd_demo(args) -> int:
         png = render_task(name, out / f"{name}.png")
         rrd = out / f"{name}.rrd"
         summary = viz.record_episodes(name, "random", episodes=1, out=rrd, seed=args.seed)
-        print(f"{name:10s} episode: {summary['steps']} steps, event {summary['events'][0]!r}, "
+        print(f"{name:10s} episode: {summary['steps'][0]} steps, event {summary['events'][0]!r}, "
               f"return {summary['returns'][0]:+.0f}")
         print(f"{'':10s} picture  {png}")
         print(f"{'':10s} replay   {rrd}   (open: rerun {rrd})")

@@ -159,6 +159,12 @@ class MBBEnv(gym.Env):
         dist[self._ray_geom < 0] = self.task.max_range   # nothing within range
         return dist
 
+    def ray_directions(self, state: np.ndarray | None = None) -> np.ndarray:
+        """Unit directions ``(n_rays, 3)`` of the rays at ``state`` (default: the current state)."""
+        out = np.empty(3 * self._n_rays)
+        self._ray_directions(self.get_state() if state is None else np.asarray(state, dtype=float), out)
+        return out.reshape(self._n_rays, 3)
+
     def ray_origin(self) -> np.ndarray:
         return self.data.site_xpos[self._lidar_site].copy()
 

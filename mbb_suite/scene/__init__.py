@@ -13,8 +13,6 @@ Conventions shared with the robot assets and the env:
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import mujoco
 import numpy as np
 
@@ -140,6 +138,7 @@ def _apply_robot_params(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
         for i, sign in ((1, -1.0), (2, 1.0)):
             spec.site(f"thrust{i}").pos[0] = sign * arm
             spec.geom(f"rotor{i}").pos[0] = sign * arm
+            spec.geom(f"motor{i}").pos[0] = sign * arm
         spec.geom("frame").size[0] = arm
     # The env maps Box(-1, 1) onto the task's action range; the actuators' own limits match it.
     if task.robot.name == "quadrotor":
@@ -160,13 +159,8 @@ def build_spec(task: "str | task_lib.Task") -> mujoco.MjSpec:
     return spec
 
 
-@lru_cache(maxsize=16)
-def _compiled_xml(path: str, digest: str) -> str:
-    return build_spec(task_lib.load(path)).to_xml()
-
-
 def build_model(task: "str | task_lib.Task") -> mujoco.MjModel:
-    """Compile a task's scene. The composed XML is cached per task file content."""
+    """Compile a task's scene."""
     task = task_lib.load(task)
     return build_spec(task).compile()
 

@@ -1,0 +1,412 @@
+"""Benchmarks of the suite: ``python -m mbb_suite.bench [--only NAME ...] [--json PATH]``.
+
+A registry of named benchmarks. Each is a function ``fn(opts) -> dict`` registered with
+:func:`benchmark`; it prints a small table and returns a dict of plain numbers (and strings), which
+``--json PATH`` writes together with the machine and library versions. Benchmarks *report*: a
+missed target prints ``MISS`` but never fails the process (the exit status is non-zero only when a
+benchmark itself crashes or an unknown name is asked for).
+
+Timing discipline (shared by every benchmark through :func:`measure`): ``time.perf_counter``, a
+warm-up that also calibrates the number of steps, then ``--repeats`` timed runs of about
+``--seconds`` each, interleaved across the loops of one benchmark so that slow drifts of the machine
+hit every loop alike; the best run is the headline number (the median is kept in the JSON). Everything
+runs in this one thread (MuJoCo's ``mj_step`` is single-threaded); other load on the machine shows
+up as noise, so compare numbers of one run, not across machines.
+
+Adding a benchmark::
+
+    @benchmark("name", "one line of what it measures")
+    def _bench_name(opts: Options) -> dict:
+        ...
+        return {"some_rate": 123.0}
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+import traceback
+import types
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["Options", "Loop", "BENCHMARKS", "benchmark", "measure", "busy_warning", "run", "main"]
+
+
+# --- registry -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Options:
+    seconds: float = 1.5      # length of one timed repeat of one loop
+    repeats: int = 3
+    warmup: float = 0.3       # seconds of warm-up (and step-count calibration) per loop
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class _Entry:
+    fn: Callable[[Options], dict]
+    help: str
+
+
+BENCHMARKS: dict[str, _Entry] = {}
+
+
+def benchmark(name: str, help: str = ""):
+    """Register ``fn(opts) -> dict`` as benchmark ``name`` (selectable with ``--only name``)."""
+    def register(fn: Callable[[Options], dict]):
+        if name in BENCHMARKS:
+            raise ValueError(f"benchmark {name!r} registered twice")
+        BENCHMARKS[name] = _Entry(fn, help or (fn.__doc__ or "").strip().splitlines()[0])
+        return fn
+    return register
+
+
+# --- timing ---------------------------------------------------------------------------------------
+
+@dataclass
+class Loop:
+    """A timed loop: ``run(inputs)`` performs ``len(inputs)`` steps and returns how many resets it did.
+
+    ``inputs(n)`` pre-generates the per-step inputs (random actions) outside the timed region.
+    """
+
+    name: str
+    run: Callable[[np.ndarray], int]
+    inputs: Callable[[int], np.ndarray]
+
+
+def measure(loops: list[Loop], opts: Options) -> dict[str, dict[str, Any]]:
+    """Steps/s of each loop: warm-up + calibration, then ``opts.repeats`` interleaved timed runs."""
+    plans = {}
+    for loop in loops:
+        chunk, steps, t0 = loop.inputs(64), 0, time.perf_counter()
+        while True:
+            loop.run(chunk)
+            steps += len(chunk)
+            elapsed = time.perf_counter() - t0
+            if elapsed >= opts.warmup:
+                break
+        n = max(200, int(steps / elapsed * opts.seconds))
+        plans[loop.name] = (loop, loop.inputs(n))
+    runs: dict[str, list[tuple[float, int, float]]] = {name: [] for name in plans}
+    for _ in range(opts.repeats):
+        for name, (loop, inputs) in plans.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            resets = loop.run(inputs)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            runs[name].append((len(inputs) / wall, resets, cpu / wall))
+    out = {}
+    for name, rs in runs.items():
+        rates = [r for r, _, _ in rs]
+        n = len(plans[name][1])
+        best = max(range(len(rs)), key=lambda i: rates[i])
+        out[name] = {"best": rates[best], "median": statistics.median(rates), "all": rates, "steps": n,
+                     "resets_per_1k": 1000.0 * statistics.mean(k for _, k, _ in rs) / n,
+                     # CPU time / wall time of the best run: well below 1 means the machine was busy
+                     "cpu_share_best": rs[best][2], "cpu_share_all": [c for _, _, c in rs]}
+    return out
+
+
+def busy_warning(rates: dict[str, dict[str, Any]], threshold: float = 0.95) -> str | None:
+    """A warning naming the loops whose best run got less than ``threshold`` of a CPU (others ran too)."""
+    busy = {k: v["cpu_share_best"] for k, v in rates.items() if v["cpu_share_best"] < threshold}
+    if not busy:
+        return None
+    return ("warning: the machine was busy, these loops got less than a full CPU in their best run "
+            "(rates are low and ratios noisy): " + ", ".join(f"{k} {v:.0%}" for k, v in busy.items()))
+
+
+def _fmt_rate(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:,.0f}"
+
+
+def _verdict(value: float | None, target: float) -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:.2f} {'PASS' if value >= target else 'MISS'}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+# --- env benchmark --------------------------------------------------------------------------------
+
+ENV_TARGET_PHYSICS_RATIO = 0.5     # env steps/s >= 0.5 x physics-only steps/s (Python overhead <= physics)
+ENV_TARGET_CHEETAH_RATIO = 2.0     # gym.make'd car steps/s >= 2 x HalfCheetah-v5 steps/s
+
+
+def _env_loop(name: str, env, seed: int) -> Loop:
+    """Random actions through ``env.step``, resetting on termination/truncation inside the loop."""
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    step, reset = env.step, env.reset
+
+    def run(actions: np.ndarray) -> int:
+        resets = 0
+        for a in actions:
+            _, _, terminated, truncated, _ = step(a)
+            if terminated or truncated:
+                reset()
+                resets += 1
+        return resets
+
+    return Loop(name, run, lambda n: rng.uniform(low, high, (n, *low.shape)).astype(env.action_space.dtype))
+
+
+def _physics_loop(name: str, env, seed: int, reset_every: int = 100) -> Loop:
+    """The physics-only cost of one step of an MBB env: ``frame_skip`` x ``mj_step`` + one ``mj_multiRay``.
+
+    Runs on the env's own model/data from a valid start state, with random in-range controls. The
+    start state is restored every ``reset_every`` steps and whenever the robot touches a hazard (the
+    env ends the episode there too): a quadrotor left lying on the ground or pressed into a wall has
+    ~5 contacts and costs ~2.5x the physics of free flight, which would flatter the env's ratio.
+    The check is one read of the ``hazard`` sensor per step.
+    """
+    import mujoco
+    from mbb_suite import scene
+
+    env.reset(seed=seed)
+    m, d = env.model, env.data
+    qpos0, qvel0 = d.qpos.copy(), d.qvel.copy()
+    fs = env._frame_skip
+    n_rays = env._n_rays
+    vec = np.zeros(3 * n_rays)
+    env._ray_directions(env.get_state(), vec)       # the fan at the start pose
+    origin = d.site_xpos[env._lidar_site]             # a view: follows the robot
+    geom, dist = np.zeros(n_rays, dtype=np.int32), np.zeros(n_rays)
+    cutoff = env.task.max_range
+    rng = np.random.default_rng(seed)
+    lo, hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
+    limited = m.actuator_ctrllimited.astype(bool)
+    if not limited.all():   # unlimited actuators: use the env's action mapping instead
+        raise RuntimeError(f"{name}: actuators without ctrlrange; the physics loop needs in-range controls")
+    sensordata, adr = d.sensordata, env._hazard_adr
+    counter = [0]
+
+    def run(ctrls: np.ndarray) -> int:
+        resets, k = 0, counter[0]
+        step, ray, ctrl = mujoco.mj_step, mujoco.mj_multiRay, d.ctrl
+        for c in ctrls:
+            ctrl[:] = c
+            for _ in range(fs):
+                step(m, d)
+            ray(m, d, origin, vec, scene.RAY_GROUPS, 1, -1, geom, dist, None, n_rays, cutoff)
+            k += 1
+            if k >= reset_every or sensordata[adr] > 0:
+                mujoco.mj_resetData(m, d)
+                d.qpos[:] = qpos0
+                d.qvel[:] = qvel0
+                resets, k = resets + 1, 0
+        counter[0] = k
+        return resets
+
+    return Loop(name, run, lambda n: rng.uniform(lo, hi, (n, len(lo))))
+
+
+def _cheetah_physics_loop(name: str, env, seed: int) -> Loop:
+    """HalfCheetah-v5's own physics per step: ``frame_skip`` x ``mj_step`` + ``mj_rnePostConstraint``."""
+    import mujoco
+
+    u = env.unwrapped
+    m, d, fs = u.model, u.data, u.frame_skip
+    lo, hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
+    rng = np.random.default_rng(seed)
+
+    def run(ctrls: np.ndarray) -> int:
+        step, ctrl = mujoco.mj_step, d.ctrl
+        for c in ctrls:
+            ctrl[:] = c
+            for _ in range(fs):
+                step(m, d)
+            mujoco.mj_rnePostConstraint(m, d)
+        return 0
+
+    return Loop(name, run, lambda n: rng.uniform(lo, hi, (n, len(lo))))
+
+
+class _MissingModule(types.ModuleType):
+    """Stand-in for an optional module that is imported but not used on the stepping path."""
+
+    def __getattr__(self, attr):
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        raise ImportError(f"{self.__name__} is not installed (stubbed by mbb_suite.bench; only {attr!r} was asked for)")
+
+
+def _make_half_cheetah():
+    """``(env, note)``: ``gym.make("HalfCheetah-v5")``, or ``(None, why)`` when it cannot be built.
+
+    Gymnasium 1.x imports ``imageio`` in ``gymnasium.envs.mujoco.mujoco_rendering`` but uses it only to
+    save rendered frames to disk. If ``imageio`` is not installed, the benchmark does not install it:
+    it reports that and puts a stub in ``sys.modules`` (raising ``ImportError`` on any use), so the
+    stepping path, which never touches it, can still be timed.
+    """
+    import gymnasium as gym
+
+    notes = []
+    for _ in range(3):
+        try:
+            return gym.make("HalfCheetah-v5"), "; ".join(notes)
+        except ModuleNotFoundError as exc:
+            if exc.name == "imageio" and "imageio" not in sys.modules:
+                notes.append("imageio is not installed (gymnasium imports it for saving rendered frames only): "
+                             "stubbed for this run, stepping does not use it")
+                sys.modules["imageio"] = _MissingModule("imageio")
+                for mod in [k for k in sys.modules if k.startswith("gymnasium.envs.mujoco")]:
+                    del sys.modules[mod]
+                continue
+            return None, f"HalfCheetah-v5 needs the missing package {exc.name!r} (not installed)"
+        except Exception as exc:   # noqa: BLE001 - report, don't crash the benchmark
+            return None, f"HalfCheetah-v5 could not be made: {type(exc).__name__}: {exc}"
+    return None, "HalfCheetah-v5 could not be made"
+
+
+@benchmark("env", "env steps/s (unwrapped, gym.make) vs physics-only cost and HalfCheetah-v5")
+def _bench_env(opts: Options) -> dict:
+    import gymnasium as gym
+    import mujoco
+
+    from mbb_suite import envs
+
+    tasks = list(envs.ENV_IDS)
+    loops, keep = [], []
+    for i, task in enumerate(tasks):
+        seed = opts.seed + i
+        raw = envs.make(task)
+        wrapped = gym.make(envs.ENV_IDS[task])
+        ref = envs.make(task)                       # separate model/data for the physics-only loop
+        keep += [raw, wrapped, ref]
+        loops += [_env_loop(f"{task}/unwrapped", raw, seed), _env_loop(f"{task}/gym.make", wrapped, seed),
+                  _physics_loop(f"{task}/physics", ref, seed)]
+    cheetah, cheetah_note = _make_half_cheetah()
+    if cheetah is not None:
+        loops += [_env_loop("HalfCheetah-v5/gym.make", cheetah, opts.seed),
+                  _cheetah_physics_loop("HalfCheetah-v5/physics", cheetah, opts.seed)]
+
+    rates = measure(loops, opts)
+    best = {k: v["best"] for k, v in rates.items()}
+
+    cheetah_rate = best.get("HalfCheetah-v5/gym.make")
+    result: dict[str, Any] = {"timing": rates, "tasks": {}, "half_cheetah_note": cheetah_note,
+                              "half_cheetah_steps_per_s": cheetah_rate,
+                              "half_cheetah_physics_steps_per_s": best.get("HalfCheetah-v5/physics"),
+                              "targets": {"env_over_physics": ENV_TARGET_PHYSICS_RATIO,
+                                          "car_over_half_cheetah": ENV_TARGET_CHEETAH_RATIO}}
+    rows = []
+    for task, raw in zip(tasks, keep[0::3]):
+        u, g, p = best[f"{task}/unwrapped"], best[f"{task}/gym.make"], best[f"{task}/physics"]
+        r = {"frame_skip": raw._frame_skip, "physics_timestep": float(raw.model.opt.timestep),
+             "unwrapped_steps_per_s": u, "gym_make_steps_per_s": g, "physics_steps_per_s": p,
+             "unwrapped_over_physics": u / p, "gym_make_over_physics": g / p,
+             "overhead_us_per_step": 1e6 * (1 / g - 1 / p),
+             "resets_per_1k_steps": rates[f"{task}/gym.make"]["resets_per_1k"],
+             "over_half_cheetah": g / cheetah_rate if cheetah_rate else None}
+        result["tasks"][task] = r
+        rows.append([task, str(r["frame_skip"]), _fmt_rate(u), _fmt_rate(g), _fmt_rate(p),
+                     _verdict(r["unwrapped_over_physics"], ENV_TARGET_PHYSICS_RATIO),
+                     _verdict(r["gym_make_over_physics"], ENV_TARGET_PHYSICS_RATIO),
+                     f"{r['overhead_us_per_step']:.0f}", f"{r['resets_per_1k_steps']:.1f}",
+                     _verdict(r["over_half_cheetah"], ENV_TARGET_CHEETAH_RATIO) if task == "car"
+                     else (f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a")])
+    if cheetah_rate:
+        cp = best["HalfCheetah-v5/physics"]
+        rows.append(["HalfCheetah-v5", str(cheetah.unwrapped.frame_skip), "-", _fmt_rate(cheetah_rate),
+                     _fmt_rate(cp), "-", f"{cheetah_rate / cp:.2f}", f"{1e6 * (1 / cheetah_rate - 1 / cp):.0f}",
+                     f"{rates['HalfCheetah-v5/gym.make']['resets_per_1k']:.1f}", "1.00"])
+    print(f"env steps/s, best of {opts.repeats} x ~{opts.seconds:g} s (random actions; resets on termination are "
+          f"inside the timed loop, as in training; mujoco {mujoco.__version__}, gymnasium {gym.__version__})")
+    print(_table(["task", "fskip", "unwrapped/s", "gym.make/s", "physics/s",
+                  f"unwr/phys>={ENV_TARGET_PHYSICS_RATIO}", f"gym/phys>={ENV_TARGET_PHYSICS_RATIO}",
+                  "overhead_us", "resets/1k", f"vs_cheetah>={ENV_TARGET_CHEETAH_RATIO:g}"], rows))
+    print("physics/s = frame_skip x mj_step + 1 mj_multiRay (8 rays) on the env's own model "
+          "(HalfCheetah: 5 x mj_step + mj_rnePostConstraint); overhead_us = 1/gym.make - 1/physics; "
+          "vs_cheetah = gym.make steps/s over HalfCheetah-v5's")
+    if cheetah_note:
+        print(f"note: {cheetah_note}")
+    warning = busy_warning(rates)
+    result["busy_warning"] = warning
+    if warning:
+        print(warning)
+    for env in keep + ([cheetah] if cheetah is not None else []):
+        env.close()
+    return result
+
+
+# --- driver ---------------------------------------------------------------------------------------
+
+def _machine() -> dict[str, Any]:
+    import gymnasium
+    import mujoco
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"python": platform.python_version(), "numpy": np.__version__, "mujoco": mujoco.__version__,
+            "gymnasium": gymnasium.__version__, "platform": platform.platform(), "cpu": cpu,
+            "cpu_count": os.cpu_count(), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def run(names: list[str] | None = None, opts: Options = Options()) -> tuple[dict[str, Any], bool]:
+    """Run the named benchmarks (all by default): ``({name: result}, any_crashed)``."""
+    results, crashed = {}, False
+    for name in names or list(BENCHMARKS):
+        print(f"== {name}: {BENCHMARKS[name].help}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            results[name] = BENCHMARKS[name].fn(opts)
+        except Exception as exc:   # noqa: BLE001 - a crash of one benchmark doesn't hide the others
+            traceback.print_exc()
+            results[name] = {"error": f"{type(exc).__name__}: {exc}"}
+            crashed = True
+        print(f"({name}: {time.perf_counter() - t0:.1f} s)\n", flush=True)
+    return results, crashed
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mbb_suite.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--only", action="append", metavar="NAME",
+                        help=f"run only this benchmark (repeatable); one of: {', '.join(BENCHMARKS)}")
+    parser.add_argument("--json", metavar="PATH", help="write all results (and machine info) as JSON")
+    parser.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    parser.add_argument("--seconds", type=float, default=Options.seconds, help="seconds per timed repeat")
+    parser.add_argument("--repeats", type=int, default=Options.repeats)
+    parser.add_argument("--seed", type=int, default=Options.seed)
+    args = parser.parse_args(argv)
+    if args.list:
+        for name, entry in BENCHMARKS.items():
+            print(f"{name:12s} {entry.help}")
+        return 0
+    unknown = [n for n in args.only or [] if n not in BENCHMARKS]
+    if unknown:
+        parser.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(BENCHMARKS)}")
+    if args.seconds <= 0 or args.repeats < 1:
+        parser.error("--seconds must be > 0 and --repeats >= 1")
+    opts = Options(seconds=args.seconds, repeats=args.repeats, seed=args.seed)
+    results, crashed = run(args.only, opts)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": _machine(), "options": dataclasses.asdict(opts),
+                       "results": results}, f, indent=2, default=float)
+            f.write("\n")
+        print(f"wrote {args.json}")
+    return 1 if crashed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

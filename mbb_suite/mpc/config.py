@@ -1,0 +1,119 @@
+"""The ``[mpc]`` table of a task file, validated into :class:`MPCConfig`.
+
+Every number of appendix problem (15) lives in the task file (DECISIONS preamble); this module only
+reads and checks them. Layout::
+
+    [mpc]
+    horizon = 80                  # H
+    growth = 1.1                  # gamma, the position-error growth factor (> 1, not a discount)
+    position_weight = [10, 10]    # diag(Q)
+    action_weight = [1, 1]        # diag(R)
+    reference = [3.5, 3.5]        # p_ref
+    d_min = 0.277                 # safety distance of the dual obstacle constraints
+    obstacle_margin = 0.0         # the MPC boxes are the task's obstacles grown by this (quadrotor: 0.5 = Eq. 19)
+    guess_waypoints = []          # optional [[x, y], ...] the cold-start guess passes through
+    max_iter = 1000               # IPOPT iteration limit of a cold solve
+    tol = 1e-6                    # IPOPT tolerance
+
+    [mpc.state_bounds]            # S~: [low, high] per state name; states not listed are free
+    x = [-4.723, 4.723]
+
+    [mpc.policy]                  # receding-horizon policy (MPCPolicy)
+    replan_every = 1              # re-solve every k env steps, replay the plan in between
+    max_iter = 100                # IPOPT iteration limit of a warm-started re-solve
+
+The terminal set Gamma_3 is the task's goal region (``[goal]``, DECISIONS D5: env, VI and MPC use the
+same sets); the input set Delta is the task's physical action range (``[action]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbb_suite import task as task_lib
+from mbb_suite.task import TaskError, _Reader
+
+__all__ = ["MPCConfig", "PolicyConfig"]
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    replan_every: int = 1
+    max_iter: int = 100
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    horizon: int
+    growth: float
+    position_weight: np.ndarray
+    action_weight: np.ndarray
+    reference: np.ndarray
+    d_min: float
+    obstacle_margin: float
+    state_low: np.ndarray        # S~ (with -inf / +inf for free states)
+    state_high: np.ndarray
+    guess_waypoints: np.ndarray  # (k, 2), possibly empty
+    max_iter: int
+    tol: float
+    policy: PolicyConfig
+
+    @classmethod
+    def from_task(cls, task: "str | task_lib.Task") -> "MPCConfig":
+        task = task_lib.load(task)
+        if "mpc" not in task.extra:
+            raise TaskError(f"{task.path}: field 'mpc': is required for the MPC but missing")
+        raw = task.extra["mpc"]
+        if not isinstance(raw, dict):
+            raise TaskError(f"{task.path}: field 'mpc': expected a table, got {raw!r}")
+        r = _Reader(task.path, raw, "mpc.")
+        horizon = r.integer("horizon", positive=True)
+        growth = r.number("growth", positive=True)
+        q = r.vector("position_weight", 2)
+        rr = r.vector("action_weight", 2)
+        for key, vec in (("position_weight", q), ("action_weight", rr)):
+            if np.any(vec < 0):
+                raise r.error(key, f"weights must be >= 0, got {vec.tolist()}")
+        reference = r.vector("reference", 2)
+        d_min = r.number("d_min", nonnegative=True)
+        margin = r.number("obstacle_margin", 0.0, nonnegative=True)
+        waypoints_raw = r._raw("guess_waypoints", [])
+        if not isinstance(waypoints_raw, list) or not all(
+            isinstance(w, list) and len(w) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                        and np.isfinite(v) for v in w) for w in waypoints_raw):
+            raise r.error("guess_waypoints", f"expected a list of [x, y] pairs of finite numbers, got {waypoints_raw!r}")
+        waypoints = np.array(waypoints_raw, dtype=float).reshape(-1, 2)
+        max_iter = r.integer("max_iter", 1000, positive=True)
+        tol = r.number("tol", 1e-6, positive=True)
+
+        names = task.robot.state_names
+        low = np.full(len(names), -np.inf)
+        high = np.full(len(names), np.inf)
+        bounds = r.sub("state_bounds", required=False)
+        if bounds is not None:
+            for key in list(bounds.table):
+                if key not in names:
+                    raise bounds.error(key, f"unknown state name (value {bounds.table[key]!r}); "
+                                            f"the {task.robot.name} state is {list(names)}")
+                lo, hi = bounds.vector(key, 2)
+                if lo >= hi:
+                    raise bounds.error(key, f"expected [low, high] with low < high, got {[lo, hi]}")
+                i = names.index(key)
+                low[i], high[i] = lo, hi
+            bounds.done()
+
+        policy = PolicyConfig()
+        pol = r.sub("policy", required=False)
+        if pol is not None:
+            policy = PolicyConfig(replan_every=pol.integer("replan_every", 1, positive=True),
+                                  max_iter=pol.integer("max_iter", 100, positive=True))
+            pol.done()
+        r.done()
+
+        for arr in (low, high, waypoints):
+            arr.flags.writeable = False
+        return cls(horizon=horizon, growth=growth, position_weight=q, action_weight=rr, reference=reference,
+                   d_min=d_min, obstacle_margin=margin, state_low=low, state_high=high,
+                   guess_waypoints=waypoints, max_iter=max_iter, tol=tol, policy=policy)

@@ -1,0 +1,17 @@
+"""Visualisation of episodes of the suite.
+
+:mod:`mbb_suite.viz.rerun` records episodes of a task into a Rerun ``.rrd`` file (``rerun FILE`` opens
+it); it imports ``rerun-sdk`` lazily, so ``import mbb_suite.viz`` stays cheap.
+"""
+
+from __future__ import annotations
+
+__all__ = ["record_episodes", "run_episode", "write_recording", "random_policy", "POLICIES"]
+
+
+def __getattr__(name):
+    if name in __all__:
+        from mbb_suite.viz import rerun as _rerun
+
+        return getattr(_rerun, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
