@@ -191,7 +191,7 @@ def _physics_loop(name: str, env, seed: int, reset_every: int = 100) -> Loop:
     rng = np.random.default_rng(seed)
     lo, hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
     limited = m.actuator_ctrllimited.astype(bool)
-    if not limited.all():   # unlimited actuators: use the env's action mapping instead
+    if not limited.all():
         raise RuntimeError(f"{name}: actuators without ctrlrange; the physics loop needs in-range controls")
     sensordata, adr = d.sensordata, env._hazard_adr
     counter = [0]

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, Callable
 
 import gymnasium as gym
 import mujoco
@@ -12,6 +13,23 @@ from mbb_suite import scene
 from mbb_suite import task as task_lib
 
 EVENTS = ("none", "goal", "collision", "tilt", "trap", "timeout")
+
+
+def _region_test(region: task_lib.Region | None) -> Callable[[float, float, float], bool]:
+    """A scalar membership test equal to ``Region.contains``, in plain floats (it runs every step)."""
+    if region is None:
+        return lambda u, v, angle: False
+    if region.is_disc:
+        (cu, cv), r2 = map(float, region.center), float(region.radius) ** 2
+        inside = lambda u, v: (u - cu) ** 2 + (v - cv) ** 2 <= r2  # noqa: E731
+    else:
+        (lu, lv), (hu, hv) = map(float, region.low), map(float, region.high)
+        inside = lambda u, v: lu <= u <= hu and lv <= v <= hv  # noqa: E731
+    if region.angle_center is None:
+        return lambda u, v, angle: inside(u, v)
+    centre, tol = float(region.angle_center), float(region.angle_tolerance)
+    # |wrap(angle - centre)| via math.remainder (result in [-pi, pi]); same set as Region.contains.
+    return lambda u, v, angle: inside(u, v) and abs(math.remainder(angle - centre, 2 * math.pi)) <= tol
 
 
 class MBBEnv(gym.Env):
@@ -51,6 +69,10 @@ class MBBEnv(gym.Env):
         high = np.concatenate([self._state_high(), np.full(n_rays, self.task.max_range)]).astype(np.float32)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
 
+        self._pos_index = tuple(self.task.robot.position_index)
+        self._angle_index = self.task.robot.angle_index
+        self._in_goal, self._in_trap = _region_test(self.task.goal), _region_test(self.task.trap)
+        self._tilt = math.inf if self.task.tilt_angle is None else float(self.task.tilt_angle)
         self._ray_vec = np.zeros(3 * n_rays)
         self._ray_geom = np.zeros(n_rays, dtype=np.int32)
         self._ray_dist = np.zeros(n_rays)
@@ -66,7 +88,7 @@ class MBBEnv(gym.Env):
     def _state_high(self) -> np.ndarray: raise NotImplementedError
     def get_state(self) -> np.ndarray: raise NotImplementedError
     def _write_state(self, state: np.ndarray) -> None: raise NotImplementedError
-    def _set_controls(self, physical_action: np.ndarray) -> None: raise NotImplementedError
+    def _set_controls(self, first: float, second: float) -> None: raise NotImplementedError
     def _ray_directions(self, state: np.ndarray, out: np.ndarray) -> None: raise NotImplementedError
 
     # --- gymnasium API ----------------------------------------------------------------------------
@@ -88,22 +110,26 @@ class MBBEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
-        if not np.isfinite(a).all():
+        a0, a1 = float(a[0]), float(a[1])
+        if not (math.isfinite(a0) and math.isfinite(a1)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         # Documented convention: finite actions outside [-1, 1] are clipped, like any actuator limit.
-        self._set_controls(self._action_mid + self._action_half * np.clip(a, -1.0, 1.0))
+        a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
+        mid, half = self._action_mid, self._action_half
+        self._set_controls(mid[0] + half[0] * a0, mid[1] + half[1] * a1)
 
         m, d, adr = self.model, self.data, self._hazard_adr
-        # Data is always forwarded at the current state (reset and the end of every step do it), so
-        # the first substep only needs the control-dependent half of mj_step.
+        # Invariant: the position/velocity stages (incl. the hazard contact sensor) are computed at the
+        # current state -- by reset's mj_forward or by the mj_step1 that ends every step -- so the first
+        # substep is the control-dependent half of mj_step only (MuJoCo's documented step1/step2 split).
         mujoco.mj_step2(m, d)
-        collided = d.sensordata[adr] > 0
+        collided = False
         for _ in range(self._frame_skip - 1):
-            if collided:
+            mujoco.mj_step(m, d)                 # its forward pass checks the state it starts from
+            if d.sensordata[adr] > 0:
+                collided = True
                 break
-            mujoco.mj_step(m, d)
-            collided = d.sensordata[adr] > 0
-        mujoco.mj_forward(m, d)
+        mujoco.mj_step1(m, d)                    # positions, contacts and sensors at the final state
         collided = collided or d.sensordata[adr] > 0
         self._steps += 1
 
@@ -134,24 +160,25 @@ class MBBEnv(gym.Env):
 
     # --- pieces -----------------------------------------------------------------------------------
     def _event(self, state: np.ndarray, collided: bool) -> str:
-        task = self.task
+        """D5: collision -> tilt -> goal -> trap -> timeout; the first that holds wins."""
         if collided:
             return "collision"
-        angle = state[task.robot.angle_index]
-        if task.tilt_angle is not None and abs(angle) > task.tilt_angle:
+        angle = float(state[self._angle_index])
+        if abs(angle) > self._tilt:
             return "tilt"
-        position = state[list(task.robot.position_index)]
-        if task.goal.contains(position, angle):
+        u, v = float(state[self._pos_index[0]]), float(state[self._pos_index[1]])
+        if self._in_goal(u, v, angle):
             return "goal"
-        if task.trap is not None and task.trap.contains(position, angle):
+        if self._in_trap(u, v, angle):
             return "trap"
-        if self._steps >= task.max_steps:
+        if self._steps >= self.task.max_steps:
             return "timeout"
         return "none"
 
-    def ray_distances(self) -> np.ndarray:
-        """Noise-free ranges of the rays from the current pose (one ``mj_multiRay`` call)."""
-        self._ray_directions(self.get_state(), self._ray_vec)
+    def ray_distances(self, state: np.ndarray | None = None) -> np.ndarray:
+        """Noise-free ranges of the rays from the current pose (one ``mj_multiRay`` call);
+        ``state`` may be passed when the caller has just read it."""
+        self._ray_directions(self.get_state() if state is None else state, self._ray_vec)
         mujoco.mj_multiRay(self.model, self.data, self.data.site_xpos[self._lidar_site], self._ray_vec,
                            scene.RAY_GROUPS, 1, -1, self._ray_geom, self._ray_dist, None, self._n_rays,
                            self.task.max_range)
@@ -161,22 +188,21 @@ class MBBEnv(gym.Env):
 
     def ray_directions(self, state: np.ndarray | None = None) -> np.ndarray:
         """Unit directions ``(n_rays, 3)`` of the rays at ``state`` (default: the current state)."""
-        out = np.empty(3 * self._n_rays)
+        out = np.zeros(3 * self._n_rays)
         self._ray_directions(self.get_state() if state is None else np.asarray(state, dtype=float), out)
         return out.reshape(self._n_rays, 3)
 
     def ray_origin(self) -> np.ndarray:
+        """World position ``(3,)`` the rays start from (the robot's ``lidar`` site)."""
         return self.data.site_xpos[self._lidar_site].copy()
 
     def _observation(self, state: np.ndarray) -> np.ndarray:
-        rays = self.ray_distances()
+        """A fresh float32 array ``[state, rays]`` (never a view of internal buffers)."""
+        rays = self.ray_distances(state)
         if self.task.noise_std > 0:
             # Noisy ranges stay physical: clipped to [0, max_range].
             rays = np.clip(rays + self.np_random.normal(0.0, self.task.noise_std, rays.shape), 0.0, self.task.max_range)
-        obs = np.empty(self.observation_space.shape, dtype=np.float32)
-        obs[: len(state)] = state
-        obs[len(state):] = rays
-        return obs
+        return np.concatenate((state, rays)).astype(np.float32)
 
     def _info(self, state: np.ndarray, event: str) -> dict[str, Any]:
         return {"state": state, "event": event, "is_success": event == "goal"}

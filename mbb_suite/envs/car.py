@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mbb_suite.envs.base import MBBEnv
-from mbb_suite.task import wrap_angle
 
 
 class CarEnv(MBBEnv):
@@ -64,7 +65,7 @@ class CarEnv(MBBEnv):
         super().__init__(task, render_mode, width, height)
         p = self.task.params
         self._half_track, self._wheel_radius = 0.5 * p["track_width"], p["wheel_radius"]
-        self._z_height = self.model.site_pos[self._lidar_site][2]
+        self._cos_rays, self._sin_rays = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
 
     def _state_low(self):
         return np.array([*self.task.arena_low, -np.pi])
@@ -74,24 +75,22 @@ class CarEnv(MBBEnv):
 
     def get_state(self) -> np.ndarray:
         """``[x, y, theta]`` of the chassis, theta the yaw of its quaternion wrapped to (-pi, pi]."""
-        q = self.data.qpos
-        w, x, y, z = q[3], q[4], q[5], q[6]
-        theta = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        return np.array([q[0], q[1], float(wrap_angle(theta))])
+        x_pos, y_pos, _, w, x, y, z = self.data.qpos[:7].tolist()
+        theta = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))   # in [-pi, pi]
+        return np.array([x_pos, y_pos, math.pi if theta == -math.pi else theta])
 
     def _write_state(self, state):
         x, y, theta = state
         self.data.qpos[:7] = [x, y, 0.0, np.cos(0.5 * theta), 0.0, 0.0, np.sin(0.5 * theta)]
 
-    def _set_controls(self, physical_action):
-        v, omega = physical_action
+    def _set_controls(self, v, omega):
         spin = omega * self._half_track
         self.data.ctrl[0] = (v - spin) / self._wheel_radius   # left wheel
         self.data.ctrl[1] = (v + spin) / self._wheel_radius   # right wheel
 
     def _ray_directions(self, state, out):
         # Horizontal fan about the heading (a 2-D laser scan, whatever small roll/pitch the chassis has).
-        angles = state[2] + self.task.ray_angles
-        out[0::3] = np.cos(angles)
-        out[1::3] = np.sin(angles)
-        out[2::3] = 0.0
+        # Angle addition with the fixed fan: cos/sin of the heading once, not of 8 angles.
+        c, s = math.cos(state[2]), math.sin(state[2])
+        out[0::3] = c * self._cos_rays - s * self._sin_rays
+        out[1::3] = s * self._cos_rays + c * self._sin_rays

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mbb_suite.envs.base import MBBEnv
@@ -63,6 +65,10 @@ class QuadrotorEnv(MBBEnv):
     robot_name = "quadrotor"
     default_task = "quadrotor"
 
+    def __init__(self, task=None, render_mode=None, width=480, height=480):
+        super().__init__(task, render_mode, width, height)
+        self._cos_rays, self._sin_rays = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
+
     def _state_low(self):
         return np.array([self.task.arena_low[0], -np.inf, self.task.arena_low[1], -np.inf, -np.pi, -np.inf])
 
@@ -71,24 +77,25 @@ class QuadrotorEnv(MBBEnv):
 
     def get_state(self) -> np.ndarray:
         """``[x, vx, z, vz, phi, omega]`` read from the three joints (phi wrapped to (-pi, pi])."""
-        q, v = self.data.qpos, self.data.qvel
-        phi = (q[2] + np.pi) % (2 * np.pi) - np.pi
-        return np.array([q[0], v[0], q[1], v[1], phi if phi != -np.pi else np.pi, v[2]])
+        x, z, phi = self.data.qpos[:3].tolist()
+        vx, vz, omega = self.data.qvel[:3].tolist()
+        phi = math.remainder(phi, 2 * math.pi)   # in [-pi, pi]
+        return np.array([x, vx, z, vz, math.pi if phi == -math.pi else phi, omega])
 
     def _write_state(self, state):
         x, vx, z, vz, phi, omega = state
         self.data.qpos[:3] = [x, z, phi]
         self.data.qvel[:3] = [vx, vz, omega]
 
-    def _set_controls(self, physical_action):
-        self.data.ctrl[:2] = physical_action
+    def _set_controls(self, thrust1, thrust2):
+        ctrl = self.data.ctrl
+        ctrl[0], ctrl[1] = thrust1, thrust2
 
     def _ray_directions(self, state, out):
         # Fan in the body x-z plane centred on body +z: world direction (sin, 0, cos) of phi + angle.
-        angles = state[4] + self.task.ray_angles
-        out[0::3] = np.sin(angles)
-        out[1::3] = 0.0
-        out[2::3] = np.cos(angles)
+        c, s = math.cos(state[4]), math.sin(state[4])
+        out[0::3] = s * self._cos_rays + c * self._sin_rays
+        out[2::3] = c * self._cos_rays - s * self._sin_rays
 
 
 class TrapGoalEnv(QuadrotorEnv):

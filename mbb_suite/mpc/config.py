@@ -21,6 +21,9 @@ reads and checks them. Layout::
     [mpc.policy]                  # receding-horizon policy (MPCPolicy)
     replan_every = 1              # re-solve every k env steps, replay the plan in between
     max_iter = 100                # IPOPT iteration limit of a warm-started re-solve
+    shrinking = true              # horizon K = deadline - t (>= min_horizon) instead of a fixed H
+    min_horizon = 10
+    free_steps = 2                # no S~ / obstacle constraints on the steps s_0 fixes (see MPCPolicy)
 
 The terminal set Gamma_3 is the task's goal region (``[goal]``, DECISIONS D5: env, VI and MPC use the
 same sets); the input set Delta is the task's physical action range (``[action]``).
@@ -42,6 +45,9 @@ __all__ = ["MPCConfig", "PolicyConfig"]
 class PolicyConfig:
     replan_every: int = 1
     max_iter: int = 100
+    shrinking: bool = True
+    min_horizon: int = 10
+    free_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -107,8 +113,18 @@ class MPCConfig:
         policy = PolicyConfig()
         pol = r.sub("policy", required=False)
         if pol is not None:
-            policy = PolicyConfig(replan_every=pol.integer("replan_every", 1, positive=True),
-                                  max_iter=pol.integer("max_iter", 100, positive=True))
+            replan = pol.integer("replan_every", 1, positive=True)
+            warm_iter = pol.integer("max_iter", 100, positive=True)
+            shrinking = pol._raw("shrinking", True)
+            if not isinstance(shrinking, bool):
+                raise pol.error("shrinking", f"expected true or false, got {shrinking!r}")
+            min_horizon = pol.integer("min_horizon", 10, positive=True)
+            if min_horizon > horizon:
+                raise pol.error("min_horizon", f"must be <= mpc.horizon = {horizon}, got {min_horizon}")
+            free_steps = pol.integer("free_steps", 0)
+            if not 0 <= free_steps < min_horizon:
+                raise pol.error("free_steps", f"must be in 0..min_horizon-1 = {min_horizon - 1}, got {free_steps}")
+            policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps)
             pol.done()
         r.done()
 

@@ -24,6 +24,9 @@ from mbb_suite.paths import TASKS
 __all__ = ["Task", "TaskError", "Region", "Box", "RobotSpec", "ROBOTS", "load", "available", "wrap_angle"]
 
 
+SOLVER_SECTIONS = ("vi", "mpc")   # tables owned (and validated) by mbb_suite.vi and mbb_suite.mpc
+
+
 class TaskError(ValueError):
     """An invalid task file; the message names the file, the field and the value."""
 
@@ -123,7 +126,7 @@ class Task:
     robot: RobotSpec
     description: str
     path: Path
-    hash: str                       # sha256 of the parsed content (comments and layout do not count)
+    hash: str                       # sha256 of the parsed MDP content (no comments, layout or solver tables)
     dt: float
     physics_timestep: float
     frame_skip: int
@@ -302,7 +305,10 @@ def load(task: "str | Path | Task") -> Task:
 
 
 def _parse(path: Path, raw: dict) -> Task:
-    digest = hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()
+    # The hash identifies the MDP: the solver tables ([vi], [mpc]) are recorded by their own artifacts,
+    # so tuning a solver does not invalidate artifacts of the other one.
+    mdp = {key: value for key, value in raw.items() if key not in SOLVER_SECTIONS}
+    digest = hashlib.sha256(json.dumps(mdp, sort_keys=True).encode()).hexdigest()
     top = _Reader(path, raw, "")
     name = top.string("name")
     robot = top.sub("robot")
@@ -400,7 +406,7 @@ def _parse(path: Path, raw: dict) -> Task:
     noise_std = sensor.number("noise_std", 0.0, nonnegative=True)
     sensor.done()
 
-    extra = {key: top._raw(key) for key in ("vi", "mpc") if key in top.table}
+    extra = {key: top._raw(key) for key in SOLVER_SECTIONS if key in top.table}
     top.done()
     return Task(
         name=name, robot=spec, description=description, path=path.resolve(), hash=digest, dt=dt,

@@ -107,11 +107,14 @@ class Grid:
         """Grid coordinates ``(..., D)`` of states: periodic axes reduced into ``[0, n)``, the others
         clamped into ``[0, n − 1]`` (the documented edge clamp)."""
         c = (np.asarray(states, dtype=float) - np.asarray(self.low)) / self.spacing
-        size = np.asarray(self.size, dtype=float)
-        per = np.asarray(self.periodic)
-        wrapped = np.mod(c, size)
-        wrapped = np.where(wrapped >= size, 0.0, wrapped)
-        return np.where(per, wrapped, np.clip(c, 0.0, size - 1.0))
+        for d, (n, per) in enumerate(zip(self.size, self.periodic)):
+            col = c[..., d]
+            if per:
+                col -= n * np.floor(col / n)
+                col[col >= n] = 0.0             # -tiny reduces to n - tiny, which rounds to n
+            else:
+                np.clip(col, 0.0, n - 1.0, out=col)
+        return c
 
     def kernel_args(self):
         shape = np.asarray(self.size, dtype=np.int64)
@@ -230,9 +233,10 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
     a_high = task.action_high if a_high is None else a_high
     if np.any(a_low >= a_high):
         raise act.error("high", f"must exceed low {a_low.tolist()}, got {a_high.tolist()}")
-    if np.any(a_low < task.action_low - 1e-12) or np.any(a_high > task.action_high + 1e-12):
-        raise act.error("low", f"action grid [{a_low.tolist()}, {a_high.tolist()}] leaves the task's action "
-                               f"range [{task.action_low.tolist()}, {task.action_high.tolist()}]")
+    for key, bad in (("low", np.any(a_low < task.action_low - 1e-12)), ("high", np.any(a_high > task.action_high + 1e-12))):
+        if bad:
+            raise act.error(key, f"action grid [{a_low.tolist()}, {a_high.tolist()}] leaves the task's action "
+                                 f"range [{task.action_low.tolist()}, {task.action_high.tolist()}]")
     act.done()
 
     dt = top.number("dt", positive=True)
@@ -271,12 +275,26 @@ def classify(task: task_lib.Task, states: np.ndarray, margin: float) -> np.ndarr
     pos, ang = task.position(states), task.angle(states)
     code = np.full(states.shape[:-1], NONE, dtype=np.int8)
     if task.trap is not None:
-        code[task.trap.contains(pos, ang)] = TRAP
-    code[task.goal.contains(pos, ang)] = GOAL
+        code[_in_region(task.trap, pos, ang)] = TRAP
+    code[_in_region(task.goal, pos, ang)] = GOAL
     if task.tilt_angle is not None:
         code[np.abs(ang) > task.tilt_angle] = TILT
     code[task.in_obstacle(pos, margin) | task.outside_arena(pos, margin)] = COLLISION
     return code
+
+
+def _in_region(region: task_lib.Region, pos: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """``region.contains`` evaluated only where the position is in the region's bounding box (the
+    exact test stays the Region's own; the prefilter only saves time on big batches)."""
+    if region.is_disc:
+        low, high = region.center - region.radius, region.center + region.radius
+    else:
+        low, high = region.low, region.high
+    near = np.all((pos >= low) & (pos <= high), axis=-1)
+    out = np.zeros(pos.shape[:-1], dtype=bool)
+    if near.any():
+        out[near] = region.contains(pos[near], ang[near])
+    return out
 
 
 def _event_values(task: task_lib.Task) -> np.ndarray:
@@ -314,7 +332,7 @@ def _build_tables(task, settings: VISettings, gamma: float, free_states: np.ndar
     n, na, dim = free_states.shape[0], actions.shape[0], settings.grid.ndim
     coords = np.empty((n, na, dim), dtype=np.float32)
     terminal = np.empty((n, na), dtype=np.float32)
-    block = max(1, min(settings.block_size, 2_000_000 // max(na, 1)))
+    block = max(1, min(settings.block_size, 250_000 // max(na, 1)))   # keeps the temporaries in cache
     for lo in tqdm(range(0, n, block), desc=f"vi {task.name}: transitions", disable=not progress, leave=False):
         hi = min(lo + block, n)
         c, t = _transitions(task, model, settings.grid, free_states[lo:hi], actions, settings.dt,

@@ -9,6 +9,8 @@ to node 0. Keeping the grid geometry out of the kernels keeps them generic in th
 
 from __future__ import annotations
 
+import types
+
 import numba
 import numpy as np
 
@@ -28,24 +30,18 @@ def _interp_one(values, shape, strides, periodic, c, idx, w):
     for d in range(dim):
         n = shape[d]
         x = np.float64(c[d])
-        i = int(np.floor(x))
+        i = int(x)                      # coordinates are >= 0 (see the module docstring)
         if periodic[d]:
-            f = x - i
-            i = i % n
+            if i > n - 1:
+                i = n - 1
             j = i + 1
             if j == n:
                 j = 0
         else:
             if i > n - 2:
                 i = n - 2
-            if i < 0:
-                i = 0
-            f = x - i
-            if f < 0.0:
-                f = 0.0
-            elif f > 1.0:
-                f = 1.0
             j = i + 1
+        f = x - i
         lo = i * strides[d]
         hi = j * strides[d]
         g = 1.0 - f
@@ -57,13 +53,53 @@ def _interp_one(values, shape, strides, periodic, c, idx, w):
         m *= 2
     total = 0.0
     for k in range(m):
-        if w[k] != 0.0:
-            total += w[k] * values[idx[k]]
+        total += w[k] * values[idx[k]]
     return total
 
 
-@numba.njit(parallel=True, **_OPTS)
-def interpolate(values, shape, strides, periodic, coords):
+@numba.njit(inline="always", **_OPTS)
+def _axis(x, n, periodic):
+    """Lower node, upper node and fraction of coordinate ``x`` on an axis of ``n`` nodes."""
+    i = int(x)
+    if periodic:
+        if i > n - 1:
+            i = n - 1
+        j = i + 1
+        if j == n:
+            j = 0
+    else:
+        if i > n - 2:
+            i = n - 2
+        j = i + 1
+    return i, j, x - i
+
+
+@numba.njit(inline="always", **_OPTS)
+def _interp3(values, shape, strides, periodic, c):
+    """The 3-D case of :func:`_interp_one` written out (about twice as fast)."""
+    i0, j0, f0 = _axis(np.float64(c[0]), shape[0], periodic[0])
+    i1, j1, f1 = _axis(np.float64(c[1]), shape[1], periodic[1])
+    i2, j2, f2 = _axis(np.float64(c[2]), shape[2], periodic[2])
+    a0, b0 = i0 * strides[0], j0 * strides[0]
+    a1, b1 = i1 * strides[1], j1 * strides[1]
+    a2, b2 = i2 * strides[2], j2 * strides[2]
+    g2 = 1.0 - f2
+    v00 = values[a0 + a1 + a2] * g2 + values[a0 + a1 + b2] * f2
+    v01 = values[a0 + b1 + a2] * g2 + values[a0 + b1 + b2] * f2
+    v10 = values[b0 + a1 + a2] * g2 + values[b0 + a1 + b2] * f2
+    v11 = values[b0 + b1 + a2] * g2 + values[b0 + b1 + b2] * f2
+    g1 = 1.0 - f1
+    return (v00 * g1 + v01 * f1) * (1.0 - f0) + (v10 * g1 + v11 * f1) * f0
+
+
+@numba.njit(inline="always", **_OPTS)
+def _interp(values, shape, strides, periodic, c, idx, w):
+    if shape.shape[0] == 3:
+        return _interp3(values, shape, strides, periodic, c)
+    return _interp_one(values, shape, strides, periodic, c, idx, w)
+
+
+def _interpolate(values, shape, strides, periodic, coords):
     """Interpolated values at ``coords`` ``(P, D)``; returns ``(P,)`` float64."""
     npts = coords.shape[0]
     corners = 1 << shape.shape[0]
@@ -71,12 +107,11 @@ def interpolate(values, shape, strides, periodic, coords):
     for p in numba.prange(npts):
         idx = np.empty(corners, dtype=np.int64)
         w = np.empty(corners)
-        out[p] = _interp_one(values, shape, strides, periodic, coords[p], idx, w)
+        out[p] = _interp(values, shape, strides, periodic, coords[p], idx, w)
     return out
 
 
-@numba.njit(parallel=True, **_OPTS)
-def q_values(values, shape, strides, periodic, coords, terminal, discount):
+def _q_values(values, shape, strides, periodic, coords, terminal, discount):
     """Q ``(P, A)``: ``terminal[p, a]`` where it is not NaN, else ``discount * V(coords[p, a])``."""
     npts, nact = terminal.shape
     corners = 1 << shape.shape[0]
@@ -89,12 +124,11 @@ def q_values(values, shape, strides, periodic, coords, terminal, discount):
             if t == t:
                 out[p, a] = t
             else:
-                out[p, a] = discount * _interp_one(values, shape, strides, periodic, coords[p, a], idx, w)
+                out[p, a] = discount * _interp(values, shape, strides, periodic, coords[p, a], idx, w)
     return out
 
 
-@numba.njit(parallel=True, **_OPTS)
-def backup(values, shape, strides, periodic, coords, terminal, discount, mode, scale):
+def _backup(values, shape, strides, periodic, coords, terminal, discount, mode, scale):
     """One Bellman backup of ``P`` states over ``A`` actions; returns the new values ``(P,)``.
 
     ``mode`` 0: ``max_a Q``; 1: Boltzmann ``sum_a p_a Q_a`` with ``p ∝ exp(Q / scale)``.
@@ -112,7 +146,7 @@ def backup(values, shape, strides, periodic, coords, terminal, discount, mode, s
             if t == t:
                 qa = np.float64(t)
             else:
-                qa = discount * _interp_one(values, shape, strides, periodic, coords[p, a], idx, w)
+                qa = discount * _interp(values, shape, strides, periodic, coords[p, a], idx, w)
             q[a] = qa
             if qa > best:
                 best = qa
@@ -127,3 +161,42 @@ def backup(values, shape, strides, periodic, coords, terminal, discount, mode, s
                 den += e
             out[p] = num / den
     return out
+
+
+# Parallel versions for big batches; serial ones for small batches, where waking the thread pool
+# costs more than the work (the greedy policy queries a few hundred points per env step).
+PARALLEL_MIN_WORK = 1 << 15
+
+def _variant(fn, parallel: bool):
+    """A separately named copy of ``fn`` compiled serial or parallel. The copy matters: numba's
+    on-disk cache is keyed by the function's name and line, not by the ``parallel`` flag."""
+    suffix = "_parallel" if parallel else "_serial"
+    copy = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + suffix, fn.__defaults__, fn.__closure__)
+    copy.__qualname__ = fn.__qualname__ + suffix
+    return numba.njit(parallel=parallel, **_OPTS)(copy)
+
+
+_interpolate_par, _interpolate_ser = _variant(_interpolate, True), _variant(_interpolate, False)
+_q_values_par, _q_values_ser = _variant(_q_values, True), _variant(_q_values, False)
+_backup_par, _backup_ser = _variant(_backup, True), _variant(_backup, False)
+
+
+def interpolate(values, shape, strides, periodic, coords):
+    """Interpolated values at ``coords`` ``(P, D)``; returns ``(P,)`` float64."""
+    fn = _interpolate_par if coords.shape[0] >= PARALLEL_MIN_WORK else _interpolate_ser
+    return fn(values, shape, strides, periodic, coords)
+
+
+def q_values(values, shape, strides, periodic, coords, terminal, discount):
+    """Q ``(P, A)``: ``terminal[p, a]`` where it is not NaN, else ``discount * V(coords[p, a])``."""
+    fn = _q_values_par if terminal.size >= PARALLEL_MIN_WORK else _q_values_ser
+    return fn(values, shape, strides, periodic, coords, terminal, discount)
+
+
+def backup(values, shape, strides, periodic, coords, terminal, discount, mode, scale):
+    """One Bellman backup of ``P`` states over ``A`` actions; returns the new values ``(P,)``.
+
+    ``mode`` 0: ``max_a Q``; 1: Boltzmann ``sum_a p_a Q_a`` with ``p ∝ exp(Q / scale)``.
+    """
+    fn = _backup_par if terminal.size >= PARALLEL_MIN_WORK else _backup_ser
+    return fn(values, shape, strides, periodic, coords, terminal, discount, mode, scale)

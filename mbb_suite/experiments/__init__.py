@@ -1,0 +1,1 @@
+"""Experiments: the training runner (``mbb-suite train``), policy evaluation, sweeps and figures."""

@@ -1,0 +1,285 @@
+"""``mbb-suite train``: one training run (a *cell*) of PPO/TD3 with or without V^M, resumable.
+
+A cell writes ``DIR/<task>/<algo>-<variant>-lam<lambda>/seed<k>/``:
+
+* ``config.json``   everything needed to rerun it (hyper-parameters, task hash, V^M path and sha256);
+* ``progress.csv``  one row per PPO iteration (1024 steps) / TD3 1000 steps: timesteps, episodes,
+                    mean return and success rate of the last 100 episodes, V^M-update flag, and every
+                    ``eval_every`` steps the deterministic evaluation return and success rate;
+* ``checkpoint.zip`` the model every ``checkpoint_every`` steps (atomic), ``model.zip`` at the end;
+* ``DONE``          the completion marker: a finished cell is never redone or overwritten.
+
+Killed mid-run, the same command resumes from ``checkpoint.zip`` (progress rows after it are dropped;
+the env restarts a fresh episode there, so a resumed run is not bit-identical to an uninterrupted one).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import NormalActionNoise
+from tqdm import tqdm
+
+import mbb_suite
+from mbb_suite import envs, task as task_lib, value
+from mbb_suite._io import atomic_path, write_text
+from mbb_suite.paths import data_dir
+from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures
+
+PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "vm_updated", "eval_return",
+                   "eval_success", "wall_time"]
+
+
+@dataclass
+class RunConfig:
+    task: str
+    algo: str = "ppo"
+    variant: str = "baseline"
+    lam: float = 1.0
+    seed: int = 0
+    timesteps: int | None = None         # default: the YAML's n_timesteps
+    out: str = "results"
+    vm: str | None = None                # V^M artifact; default baselines/vm_<source>_<task>.pt
+    eval_every: int = 10240
+    eval_episodes: int = 5
+    checkpoint_every: int = 10240
+    overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
+
+    @property
+    def cell(self) -> str:
+        lam = f"lam{self.lam:g}" if self.algo == "ppo" else "lam-"
+        return f"{self.algo}-{self.variant}-{lam}"
+
+    def run_dir(self) -> Path:
+        return Path(self.out) / task_lib.load(self.task).name / self.cell / f"seed{self.seed}"
+
+
+def hyperparameters(algo: str, env_id: str) -> dict:
+    """The rl-zoo-style hyper-parameters of ``baselines/<algo>.yml`` for ``env_id``."""
+    path = data_dir("baselines") / f"{algo}.yml"
+    table = yaml.safe_load(path.read_text())
+    if env_id not in table:
+        raise ValueError(f"{path}: no entry for {env_id!r} (have {sorted(table)})")
+    return dict(table[env_id])
+
+
+def _policy_kwargs(text: str) -> dict:
+    return eval(text, {"__builtins__": {}}, {"dict": dict, "nn": torch.nn})  # rl-zoo's string convention
+
+
+def default_vm_path(task: task_lib.Task, variant: str) -> Path:
+    source = variant.split("-")[0]
+    return data_dir("baselines") / f"vm_{source}_{task.name}.pt"
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _env_id(task: task_lib.Task) -> str:
+    ids = {"car": envs.ENV_IDS["car"], "quadrotor": envs.ENV_IDS["quadrotor"]}
+    return envs.ENV_IDS.get(task.name, ids[task.robot.name])
+
+
+def _make_env(task: task_lib.Task, seed: int) -> gym.Env:
+    env = Monitor(envs.make(task))
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    return env
+
+
+def evaluate(model, task: task_lib.Task, episodes: int, seed: int) -> tuple[float, float]:
+    """Mean return and success rate of the deterministic policy over seeded episodes."""
+    env = envs.make(task)
+    returns, successes = [], []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, done, _, info = env.step(action)
+            total += reward
+        returns.append(total)
+        successes.append(info["is_success"])
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
+class _Progress(BaseCallback):
+    """Writes progress rows, runs evaluations and checkpoints, drives the progress bar."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, task: task_lib.Task, row_every: int, total: int,
+                 episodes: int = 0):
+        super().__init__()
+        self.episodes = episodes
+        self.cfg, self.dir, self.task, self.row_every, self.total = cfg, run_dir, task, row_every, total
+        self.next_row = self.next_eval = self.next_ckpt = 0
+        self.bar = None
+        self.start = time.time()
+
+    def _on_training_start(self):
+        t = self.model.num_timesteps
+        self.next_row = (t // self.row_every + 1) * self.row_every
+        self.next_eval = (t // self.cfg.eval_every + 1) * self.cfg.eval_every
+        self.next_ckpt = (t // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+        self.bar = tqdm(total=self.total, initial=t, desc=f"{self.task.name} {self.cfg.cell} seed{self.cfg.seed}",
+                        unit="step", leave=False, disable=None)
+
+    def _on_step(self) -> bool:
+        t = self.model.num_timesteps
+        self.episodes += int(np.sum(self.locals["dones"]))
+        self.bar.update(t - self.bar.n)
+        if t >= self.next_row:
+            self.next_row += self.row_every
+            self._write_row(t)
+        if t >= self.next_ckpt:
+            self.next_ckpt += self.cfg.checkpoint_every
+            self.checkpoint()
+        return True
+
+    def _write_row(self, t: int) -> None:
+        infos = list(self.model.ep_info_buffer)
+        row = {"timesteps": t, "episodes": self.episodes,
+               "mean_return": np.mean([e["r"] for e in infos]) if infos else math.nan,
+               "success_rate": np.mean(self.model.ep_success_buffer) if self.model.ep_success_buffer else math.nan,
+               "vm_updated": int(getattr(self.model, "vm_updates", [0])[-1]) if getattr(self.model, "vm_updates", None)
+               else "", "eval_return": "", "eval_success": "", "wall_time": round(time.time() - self.start, 2)}
+        if t >= self.next_eval:
+            self.next_eval += self.cfg.eval_every
+            row["eval_return"], row["eval_success"] = evaluate(self.model, self.task, self.cfg.eval_episodes,
+                                                               seed=10_000 + self.cfg.seed * 100)
+        path = self.dir / "progress.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, PROGRESS_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self.bar.set_postfix(ret=f"{row['mean_return']:.0f}", succ=f"{row['success_rate']:.2f}")
+
+    def checkpoint(self) -> None:
+        save_model(self.model, self.dir / "checkpoint.zip")
+
+    def _on_training_end(self):
+        self.bar.close()
+
+
+def save_model(model, path: Path) -> None:
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        model.save(fh)
+
+
+def _truncate_progress(path: Path, timesteps: int) -> int:
+    """Drop progress rows written after the checkpoint; returns the episode count at the checkpoint."""
+    if not path.exists():
+        return 0
+    with path.open() as fh:
+        rows = [r for r in csv.DictReader(fh) if int(r["timesteps"]) <= timesteps]
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, PROGRESS_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return int(rows[-1]["episodes"]) if rows else 0
+
+
+def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
+    """The SB3 model of a cell, from ``baselines/<algo>.yml`` plus the MBB settings."""
+    hyper = hyperparameters(cfg.algo, _env_id(task))
+    hyper.update(cfg.overrides)
+    hyper.pop("n_envs", None)
+    hyper.pop("n_timesteps", None)
+    policy = hyper.pop("policy")
+    policy_kwargs = _policy_kwargs(hyper.pop("policy_kwargs", "dict()"))
+    policy_kwargs.update(features_extractor_class=TaskScaledFeatures, features_extractor_kwargs={"task": str(task.path)})
+    vm = None
+    if cfg.variant != "baseline":
+        vm = value.load(cfg.vm or default_vm_path(task, cfg.variant), task=task, gamma=hyper["gamma"])
+    common = dict(seed=cfg.seed, device="cpu", verbose=0)
+    if cfg.algo == "ppo":
+        if vm is not None:
+            policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"]["pi"], vf=[])
+        policy_kwargs.update(optimizer_class=PerTensorClippedAdam,
+                             optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
+        return MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
+                      max_grad_norm=math.inf, policy_kwargs=policy_kwargs,
+                      **{k: v for k, v in hyper.items() if k != "gae_lambda"}, **common)
+    if cfg.algo == "td3":
+        noise_type, noise_std = hyper.pop("noise_type", None), hyper.pop("noise_std", 0.1)
+        if noise_type == "normal":
+            hyper["action_noise"] = NormalActionNoise(np.zeros(2), noise_std * np.ones(2))
+        return MBBTD3(policy, env, variant=cfg.variant, value_model=vm, policy_kwargs=policy_kwargs, **hyper, **common)
+    raise ValueError(f"unknown algo {cfg.algo!r}, expected 'ppo' or 'td3'")
+
+
+def train(cfg: RunConfig) -> Path:
+    """Run (or resume, or skip if finished) one cell; returns its directory."""
+    torch.set_num_threads(1)
+    task = task_lib.load(cfg.task)
+    run_dir = cfg.run_dir()
+    if (run_dir / "DONE").exists():
+        print(f"{run_dir}: finished earlier, skipped")
+        return run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    hyper = hyperparameters(cfg.algo, _env_id(task))
+    total = int(cfg.timesteps or hyper["n_timesteps"])
+    env = _make_env(task, cfg.seed)
+    algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
+    checkpoint = run_dir / "checkpoint.zip"
+    episodes = 0
+    if checkpoint.exists():
+        model = algo_cls.load(checkpoint, env=env, device="cpu")
+        episodes = _truncate_progress(run_dir / "progress.csv", model.num_timesteps)
+        print(f"{run_dir}: resuming at {model.num_timesteps} steps")
+    else:
+        (run_dir / "progress.csv").unlink(missing_ok=True)
+        model = build_model(cfg, task, env)
+    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant)) if cfg.variant != "baseline" else None)
+    config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
+              "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
+              "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
+              "versions": {"mbb_suite": mbb_suite.__version__, "torch": torch.__version__,
+                           "stable_baselines3": __import__("stable_baselines3").__version__}}
+    write_text(run_dir / "config.json", json.dumps(config, indent=2, default=str))
+    row_every = model.n_steps if cfg.algo == "ppo" else 1000
+    callback = _Progress(cfg, run_dir, task, row_every, total, episodes)
+    model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback, reset_num_timesteps=False)
+    save_model(model, run_dir / "model.zip")
+    write_text(run_dir / "DONE", f"{model.num_timesteps}\n")
+    checkpoint.unlink(missing_ok=True)
+    return run_dir
+
+
+def add_train_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train PPO/TD3 with or without V^M (one resumable cell)")
+    p.add_argument("--task", required=True, help="task name or path to a .toml")
+    p.add_argument("--algo", choices=["ppo", "td3"], default="ppo")
+    p.add_argument("--variant", default="baseline",
+                   help="baseline | vi-fixed | vi-update | mpc-fixed | mpc-update (TD3: baseline | vi-fixed | mpc-fixed)")
+    p.add_argument("--lam", type=float, default=1.0, help="GAE lambda (PPO)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, help="default: n_timesteps of baselines/<algo>.yml (300K)")
+    p.add_argument("--out", default="results")
+    p.add_argument("--vm", help="V^M artifact (default: baselines/vm_<vi|mpc>_<task>.pt)")
+    p.add_argument("--eval-every", type=int, default=10240)
+    p.add_argument("--eval-episodes", type=int, default=5)
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args) -> int:
+    cfg = RunConfig(task=args.task, algo=args.algo, variant=args.variant, lam=args.lam, seed=args.seed,
+                    timesteps=args.timesteps, out=args.out, vm=args.vm, eval_every=args.eval_every,
+                    eval_episodes=args.eval_episodes)
+    run_dir = train(cfg)
+    print(f"wrote {run_dir}  (model.zip, progress.csv, config.json)")
+    return 0

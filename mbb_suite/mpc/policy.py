@@ -1,0 +1,187 @@
+"""Receding-horizon MPC policy for the gym envs of the suite."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbb_suite import task as task_lib
+from mbb_suite.mpc.config import MPCConfig
+from mbb_suite.mpc.solver import MPCResult, MPCSolver
+
+__all__ = ["MPCPolicy", "PolicyStep", "get_solver"]
+
+_SOLVERS: dict[tuple, MPCSolver] = {}
+
+
+def get_solver(task: "str | task_lib.Task", horizon: int | None = None, max_iter: int | None = None,
+               warm_max_iter: int | None = None) -> MPCSolver:
+    """A cached :class:`MPCSolver` (building one takes ~0.5-1 s; it is reused across policies)."""
+    task = task_lib.load(task)
+    key = (str(task.path), task.hash, horizon, max_iter, warm_max_iter)
+    if key not in _SOLVERS:
+        _SOLVERS[key] = MPCSolver(task, horizon=horizon, max_iter=max_iter, warm_max_iter=warm_max_iter)
+    return _SOLVERS[key]
+
+
+@dataclass
+class PolicyStep:
+    """What the policy did at one env step (``history`` of :class:`MPCPolicy`)."""
+
+    step: int
+    solved: bool              # an NLP was solved at this step (else the plan was replayed)
+    status: str               # IPOPT status of that solve ("" when replaying)
+    success: bool
+    iterations: int
+    solve_time: float
+    fallback: str             # "" | "extend" (deadline moved) | "cold" (cold full-H re-solve) | "replay" (all failed)
+
+
+class MPCPolicy:
+    """``policy(obs) -> action in [-1, 1]^2`` by receding-horizon MPC on problem (15).
+
+    At every ``replan_every``-th call it reads the low-dim state from ``obs[:state_dim]`` (or the
+    ``state`` argument: pass ``info["state"]`` for float64 precision), solves problem (15) warm-started
+    from the previous solution shifted by the number of steps since that solve, and applies the first
+    planned input; in between it replays the plan's next inputs open loop (``replan_every = 1``, the
+    default of the shipped task files, re-solves at every step).
+
+    Horizon (``shrinking``, default true): the first solve uses the task's H and sets a deadline
+    ``D = H`` (env steps); later solves use ``K = max(D - t, min_horizon)``, so Gamma_3 stays at the
+    same absolute time and the shifted previous plan is (nearly) optimal for the new problem. With a
+    fixed H (``shrinking = false``) the car never turns into the heading window: the terminal
+    constraint is always H steps away and the cost has no heading term.
+
+    ``free_steps = j`` (task file: car 1, quadrotor 2) drops S~ and the obstacle constraints at the
+    first j steps of every policy solve: those positions are fixed by the measured state (p_0; for
+    the quadrotor's Euler model p_1 = p_0 + T_s v_0 too), so the constraints there decide nothing
+    but make the whole problem infeasible whenever the full system ends a step a little inside the
+    d_min margin the plan was hugging. (``MPCSolver.solve`` keeps them by default, as in (15).)
+
+    Failures: a failed warm solve is retried warm with the horizon doubled (the deadline moves: the
+    full system lags the model), then cold from the heuristic guess with the full H (which resets the
+    deadline); if that fails too, the policy replays the last successful plan (past its
+    end, its last input). Every solve is recorded in ``history`` with its IPOPT status.
+
+    ``predicted_states`` / ``predicted_actions`` hold the plan in use (for a Rerun replay);
+    ``last_result`` the latest :class:`MPCResult`.
+    """
+
+    def __init__(self, task: "str | task_lib.Task", replan_every: int | None = None,
+                 horizon: int | None = None, warm_max_iter: int | None = None, shrinking: bool | None = None,
+                 min_horizon: int | None = None, free_steps: int | None = None,
+                 solver: MPCSolver | None = None):
+        self.task = task_lib.load(task)
+        config = MPCConfig.from_task(self.task).policy
+        self.replan_every = int(replan_every if replan_every is not None else config.replan_every)
+        if self.replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
+        self.solver = solver if solver is not None else get_solver(self.task, horizon=horizon,
+                                                                   warm_max_iter=warm_max_iter)
+        self.shrinking = config.shrinking if shrinking is None else bool(shrinking)
+        self.min_horizon = min(int(min_horizon if min_horizon is not None else config.min_horizon),
+                               self.solver.horizon)
+        self.free_steps = int(config.free_steps if free_steps is None else free_steps)
+        self._mid = 0.5 * (self.task.action_high + self.task.action_low)
+        self._half = 0.5 * (self.task.action_high - self.task.action_low)
+        self._angle = self.task.robot.angle_index
+        self._free_angle = not np.isfinite(self.solver.config.state_low[self._angle])
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the plan (call at every episode start)."""
+        self.last_result: MPCResult | None = None
+        self._plan: MPCResult | None = None   # last successful solve
+        self._since = 0                       # env steps since the plan's first state
+        self._calls = 0
+        self._deadline = self.solver.horizon
+        self.history: list[PolicyStep] = []
+
+    @property
+    def predicted_states(self) -> np.ndarray | None:
+        """``(K+1, n)`` planned states of the plan in use (from the step it was computed)."""
+        return None if self._plan is None else self._plan.states
+
+    @property
+    def predicted_actions(self) -> np.ndarray | None:
+        return None if self._plan is None else self._plan.actions
+
+    def physical_action(self, obs=None, state=None) -> np.ndarray:
+        """The physical input (task action units) for this step; advances the policy by one step."""
+        if state is None:
+            if obs is None:
+                raise ValueError("pass obs or state")
+            state = np.asarray(obs, dtype=float)[: self.task.state_dim]
+        s = np.array(state, dtype=float).reshape(self.task.state_dim)
+        step = self._calls
+        self._calls += 1
+        due = self._plan is None or step % self.replan_every == 0 or self._since >= self._plan.horizon
+        if not due:
+            self._since += 1
+            self.history.append(PolicyStep(step, False, "", True, 0, 0.0, ""))
+            return self._plan_action(self._since - 1)
+        if self._plan is not None and self._free_angle:
+            # Same heading branch as the plan (theta is free in the MPC, wrapped in the obs).
+            ref = self._plan.states[min(self._since, self._plan.horizon), self._angle]
+            s[self._angle] += 2 * np.pi * np.round((ref - s[self._angle]) / (2 * np.pi))
+        H = self.solver.horizon
+        fs = self.free_steps
+        fallback = ""
+        if self._plan is not None:
+            K = max(self._deadline - step, self.min_horizon) if self.shrinking else H
+            result = self.solver.solve(s, warm=self._plan, shift=self._since, horizon=K, free_steps=fs)
+            if not result.success and K < H:
+                # The deadline is out of reach (the full system lags the model): move it, warm.
+                K2 = min(H, 2 * K)
+                retry = self.solver.solve(s, warm=self._plan, shift=self._since, horizon=K2, free_steps=fs)
+                fallback = "extend"
+                if retry.success:
+                    result = retry
+                    self._deadline = step + K2
+            if not result.success:
+                retry = self.solver.solve(s, horizon=H, free_steps=fs)
+                fallback = "cold"
+                if retry.success:
+                    result = retry
+                    self._deadline = step + H
+        else:
+            result = self.solver.solve(s, horizon=H, free_steps=fs)
+            self._deadline = step + H
+        self.last_result = result
+        if result.success:
+            self._plan, self._since = result, 1
+            self.history.append(PolicyStep(step, True, result.status, True, result.iterations, result.solve_time,
+                                           fallback))
+            return result.actions[0].copy()
+        self.history.append(PolicyStep(step, True, result.status, False, result.iterations, result.solve_time,
+                                       "replay" if self._plan is not None else "none"))
+        if self._plan is None:
+            # Nothing to replay yet: the failed solve's first input is all there is.
+            return np.clip(result.actions[0], self.task.action_low, self.task.action_high)
+        self._since += 1
+        return self._plan_action(self._since - 1)
+
+    def _plan_action(self, k: int) -> np.ndarray:
+        return self._plan.actions[min(k, self._plan.horizon - 1)].copy()
+
+    def to_normalized(self, physical: np.ndarray) -> np.ndarray:
+        """Physical input -> the env's [-1, 1] action (inverse of the env's linear map)."""
+        return np.clip((np.asarray(physical, dtype=float) - self._mid) / self._half, -1.0, 1.0).astype(np.float32)
+
+    def __call__(self, obs, state=None) -> np.ndarray:
+        return self.to_normalized(self.physical_action(obs, state))
+
+    def stats(self) -> dict:
+        """Summary of ``history``: solves, failures, iterations and solve times."""
+        solves = [h for h in self.history if h.solved]
+        times = np.array([h.solve_time for h in solves]) if solves else np.zeros(0)
+        return {
+            "steps": len(self.history), "solves": len(solves),
+            "failures": sum(not h.success for h in solves),
+            "fallbacks": sum(bool(h.fallback) for h in solves),
+            "statuses": sorted({h.status for h in solves}),
+            "median_solve_time": float(np.median(times)) if len(times) else float("nan"),
+            "max_solve_time": float(np.max(times)) if len(times) else float("nan"),
+            "mean_iterations": float(np.mean([h.iterations for h in solves])) if solves else float("nan"),
+        }

@@ -1,0 +1,156 @@
+"""V^M, the model-based value function, behind one interface (DECISIONS D6-D7).
+
+``load(path, task=None, gamma=None)`` returns a :class:`ValueFunction`: a torch module mapping a batch
+of *full* observations ``(N, obs_dim)`` to ``(N, 1)`` values in env reward units, also callable on
+numpy arrays through :meth:`ValueFunction.predict`, with its ``metadata``. Two forms:
+
+* :class:`GridValue` -- multilinear interpolation of a VI grid (``mbb-suite vi``, ``.npz``) on the
+  low-dimensional part of the observation; the rays are ignored. Not trainable.
+* :class:`MLPValue` artifacts (``mbb-suite fit``, ``.pt``) -- the paper's 64-64 tanh network on the
+  standardised full observation, trained on VI samples or labelled MPC states whose rays were
+  rendered in MuJoCo at that pose.
+
+Given ``task`` (name, path or Task) or ``gamma``, a mismatch with the artifact raises ``ValueError``
+naming the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mbb_suite import task as task_lib
+from mbb_suite._io import atomic_path
+from mbb_suite.value.mlp import MLPValue, fit_mlp
+
+__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "save_mlp", "check_metadata",
+           "sample_free_states", "render_observations"]
+
+
+class ValueFunction(torch.nn.Module):
+    """Base: ``forward(obs) -> (N, 1)``; ``predict(obs: ndarray) -> (N,)``; ``metadata`` dict."""
+
+    metadata: dict
+
+    @torch.no_grad()
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        return self(torch.from_numpy(obs)).squeeze(-1).numpy().astype(np.float64)
+
+
+class GridValue(ValueFunction):
+    """V^M by multilinear interpolation of a VI solution at ``obs[:, :state_dim]``."""
+
+    def __init__(self, result, obs_dim: int):
+        super().__init__()
+        self.result, self.obs_dim = result, obs_dim
+        self.state_dim = result.grid.ndim
+        self.metadata = dict(result.metadata, form="grid")
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"expected observations of shape (N, {self.obs_dim}), got {tuple(obs.shape)}")
+        states = obs[:, : self.state_dim].detach().cpu().numpy().astype(np.float64)
+        return torch.as_tensor(self.result.value(states), dtype=obs.dtype).unsqueeze(-1)
+
+
+class _MLPArtifact(ValueFunction):
+    def __init__(self, model: MLPValue, metadata: dict):
+        super().__init__()
+        self.model, self.metadata = model, dict(metadata, form="mlp")
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.model(obs)
+
+
+def check_metadata(metadata: dict, source: str, task=None, gamma: float | None = None) -> None:
+    """Raise ``ValueError`` naming the field where an artifact disagrees with ``task`` / ``gamma``."""
+    if task is not None:
+        task = task_lib.load(task)
+        for field, want in (("task", task.name), ("task_hash", task.hash)):
+            if metadata.get(field) != want:
+                raise ValueError(f"{source}: field '{field}': artifact has {metadata.get(field)!r}, "
+                                 f"expected {want!r} from {task.path}")
+    if gamma is not None and not math.isclose(float(metadata.get("gamma", math.nan)), float(gamma), abs_tol=1e-12):
+        raise ValueError(f"{source}: field 'gamma': artifact has {metadata.get('gamma')!r}, expected {gamma!r} "
+                         f"(V^M must be discounted like the RL objective, D6)")
+
+
+def save_mlp(path: "str | Path", model: MLPValue, metadata: dict) -> Path:
+    """Save an MLP V^M with its metadata (atomic)."""
+    for key in ("task", "task_hash", "gamma", "dt", "source"):
+        if key not in metadata:
+            raise ValueError(f"V^M metadata needs {key!r}")
+    payload = {"format": "mbb-suite/mlp-value/1", "obs_dim": model.obs_dim, "hidden": list(model.hidden),
+               "state_dict": model.state_dict(), "metadata": json.loads(json.dumps(metadata))}
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def load(path: "str | Path", task=None, gamma: float | None = None) -> ValueFunction:
+    """Load a V^M artifact (``.npz`` VI grid or ``.pt`` MLP) and check it against ``task``/``gamma``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"V^M artifact {path} not found (build it with `mbb-suite vi` / `mbb-suite fit`)")
+    if path.suffix == ".npz":
+        from mbb_suite import vi
+
+        with np.load(path, allow_pickle=False) as data:
+            if "metadata" not in data.files:
+                raise ValueError(f"{path}: field 'metadata': missing from the artifact")
+            metadata = json.loads(str(data["metadata"]))
+        check_metadata(metadata, str(path), task, gamma)
+        loaded = task_lib.load(task if task is not None else metadata["task"])
+        return GridValue(vi.load(path, loaded, gamma), loaded.obs_dim)
+    if path.suffix == ".pt":
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if payload.get("format") != "mbb-suite/mlp-value/1":
+            raise ValueError(f"{path}: field 'format': not an mbb-suite MLP V^M artifact")
+        check_metadata(payload["metadata"], str(path), task, gamma)
+        model = MLPValue(payload["obs_dim"], tuple(payload["hidden"]))
+        model.load_state_dict(payload["state_dict"])
+        return _MLPArtifact(model, payload["metadata"])
+    raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
+
+
+# --- datasets: states with rays rendered in MuJoCo ------------------------------------------------
+
+def sample_free_states(task, low: np.ndarray, high: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``n`` states drawn uniformly from the box ``[low, high]`` whose robot is clear of every
+    obstacle and wall by its radius (the rest is rejected and redrawn)."""
+    task = task_lib.load(task)
+    rng = np.random.default_rng(seed)
+    out, have = np.empty((n, task.state_dim)), 0
+    radius = task.params["radius"]
+    while have < n:
+        s = rng.uniform(low, high, size=(2 * (n - have) + 16, task.state_dim))
+        p = task.position(s)
+        ok = ~task.in_obstacle(p, margin=radius) & ~task.outside_arena(p, margin=radius)
+        take = s[ok][: n - have]
+        out[have:have + len(take)] = take
+        have += len(take)
+    return out
+
+
+def render_observations(task, states: np.ndarray, progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Full observations for low-dim states: the robot is teleported to each state in the MuJoCo
+    scene (no stepping) and the rays are cast there. Returns ``(obs, kept)``: states the scene finds
+    in contact (possible at the margin of the geometric test) are dropped and reported in ``kept``."""
+    from mbb_suite import envs
+
+    env = envs.make(task)
+    obs, kept = [], []
+    for i, s in enumerate(tqdm(states, desc="render rays", disable=not progress, leave=False)):
+        try:
+            o, _ = env.reset(options={"state": s})
+        except ValueError:
+            continue
+        obs.append(o)
+        kept.append(i)
+    return np.array(obs, dtype=np.float32).reshape(-1, env.task.obs_dim), np.array(kept, dtype=int)
