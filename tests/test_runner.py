@@ -1,0 +1,69 @@
+"""The training runner: results tree, skip of finished cells, resume after a kill."""
+
+import csv
+import json
+
+import pytest
+
+from mbb_suite.experiments import runner
+
+QUICK = {"n_steps": 256, "batch_size": 64, "n_epochs": 1}
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(task="car", algo="ppo", variant="baseline", seed=0, timesteps=1024, out=str(tmp_path),
+                eval_every=512, eval_episodes=1, checkpoint_every=256, overrides=QUICK)
+    base.update(kw)
+    return runner.RunConfig(**base)
+
+
+def _rows(run_dir):
+    with (run_dir / "progress.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_cell_writes_results_tree_and_is_never_redone(tmp_path, capsys):
+    cfg = _cfg(tmp_path)
+    run_dir = runner.train(cfg)
+    assert run_dir == tmp_path / "car" / "ppo-baseline-lam1" / "seed0"
+    for name in ("config.json", "progress.csv", "model.zip", "DONE"):
+        assert (run_dir / name).is_file()
+    assert not (run_dir / "checkpoint.zip").exists()
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["hyperparameters"]["gamma"] == 0.998 and config["total_timesteps"] == 1024
+    assert config["task_hash"] and config["run"]["variant"] == "baseline"
+    rows = _rows(run_dir)
+    assert [int(r["timesteps"]) for r in rows] == [256, 512, 768, 1024]
+    assert rows[1]["eval_return"] != "" and rows[0]["eval_return"] == ""
+    stamp = (run_dir / "model.zip").stat().st_mtime_ns
+    runner.train(cfg)
+    assert "finished earlier, skipped" in capsys.readouterr().out
+    assert (run_dir / "model.zip").stat().st_mtime_ns == stamp
+
+
+def test_killed_cell_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
+    cfg = _cfg(tmp_path)
+    original = runner._Progress._write_row
+
+    def dies_after_600(self, t):
+        if t > 600:
+            raise KeyboardInterrupt("killed")
+        original(self, t)
+
+    monkeypatch.setattr(runner._Progress, "_write_row", dies_after_600)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(cfg)
+    run_dir = cfg.run_dir()
+    assert (run_dir / "checkpoint.zip").exists() and not (run_dir / "DONE").exists()
+    monkeypatch.setattr(runner._Progress, "_write_row", original)
+    runner.train(cfg)
+    assert "resuming at 512 steps" in capsys.readouterr().out
+    steps = [int(r["timesteps"]) for r in _rows(run_dir)]
+    assert steps == [256, 512, 768, 1024]
+    assert (run_dir / "DONE").read_text().strip() == "1024"
+
+
+def test_missing_vm_artifact_is_reported(tmp_path):
+    cfg = _cfg(tmp_path, variant="vi-fixed", vm=str(tmp_path / "nope.pt"))
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        runner.train(cfg)
