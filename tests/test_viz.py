@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 import mbb_suite  # noqa: F401  (registers the envs)
 from mbb_suite import envs
 from mbb_suite.envs import EVENTS
+from mbb_suite.experiments import policies
 from mbb_suite.viz import rerun as viz
 
 rr_chunk = pytest.importorskip("rerun.chunk")
@@ -41,7 +42,7 @@ def read_rrd(path):
 def reference_run(task_name, seed, episodes):
     """Re-run the episodes independently: what record_episodes must have recorded."""
     env = envs.make(task_name)
-    policy = viz.random_policy(env, seed)
+    policy = policies.random_policy(env, seed)
     runs = []
     for k in range(episodes):
         obs, info = env.reset(seed=seed + k)
@@ -211,21 +212,23 @@ def test_replay_cli(tmp_path, capsys):
     static, temporal = read_rrd(out)
     check_static_arena(task, static)
     assert len(temporal["/robot"]) == sum(len(run["rewards"]) + 1 for run in runs)
-    for bad in (["--policy", "no_such_policy"], ["--episodes", "0"]):
-        with pytest.raises(SystemExit):
-            parser.parse_args(["replay", "--task", "car", *bad])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["replay", "--task", "car", "--episodes", "0"])
+    bad = parser.parse_args(["replay", "--task", "car", "--policy", "no_such_policy", "--out", str(tmp_path / "x.rrd")])
+    with pytest.raises(ValueError, match="unknown policy 'no_such_policy'"):
+        bad.func(bad)
     capsys.readouterr()
 
 
 def test_random_policy_is_seeded():
     env = envs.make("car")
     obs, _ = env.reset(seed=0)
-    a, b, c = (viz.random_policy(env, s) for s in (1, 1, 2))
+    a, b, c = (policies.random_policy(env, s) for s in (1, 1, 2))
     first, second, other = (np.array([p(obs) for _ in range(5)]) for p in (a, b, c))
     np.testing.assert_array_equal(first, second)
     assert not np.allclose(first, other)
     assert first.shape == (5, 2) and np.all(np.abs(first) <= 1.0)
-    assert "random" in viz.POLICIES
+    assert "random" in policies.FACTORIES
 
 
 def test_failures_leave_no_file(tmp_path, monkeypatch):

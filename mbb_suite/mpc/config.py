@@ -12,6 +12,7 @@ reads and checks them. Layout::
     d_min = 0.277                 # safety distance of the dual obstacle constraints
     obstacle_margin = 0.0         # the MPC boxes are the task's obstacles grown by this (quadrotor: 0.5 = Eq. 19)
     guess_waypoints = []          # optional [[x, y], ...] the cold-start guess passes through
+    guess_alternatives = []       # optional list of such lists, tried in turn when a cold solve fails
     max_iter = 1000               # IPOPT iteration limit of a cold solve
     tol = 1e-6                    # IPOPT tolerance
 
@@ -23,6 +24,8 @@ reads and checks them. Layout::
     max_iter = 100                # IPOPT iteration limit of a warm-started re-solve
     shrinking = true              # horizon K = deadline - t (>= min_horizon) instead of a fixed H
     min_horizon = 10
+    arrival_margin = 10           # deadline = first plan step in Gamma_3 + this (-1: deadline = H)
+    max_failures = 3              # failed warm steps in a row (plan replayed) before a cold full-H solve
     free_steps = 2                # no S~ / obstacle constraints on the steps s_0 fixes (see MPCPolicy)
 
 The terminal set Gamma_3 is the task's goal region (``[goal]``, DECISIONS D5: env, VI and MPC use the
@@ -48,6 +51,8 @@ class PolicyConfig:
     shrinking: bool = True
     min_horizon: int = 10
     free_steps: int = 0
+    arrival_margin: int | None = None
+    max_failures: int = 3
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,7 @@ class MPCConfig:
     state_low: np.ndarray        # S~ (with -inf / +inf for free states)
     state_high: np.ndarray
     guess_waypoints: np.ndarray  # (k, 2), possibly empty
+    guess_alternatives: tuple    # of (k, 2) arrays: waypoints tried in turn when a cold solve fails
     max_iter: int
     tol: float
     policy: PolicyConfig
@@ -85,12 +91,11 @@ class MPCConfig:
         reference = r.vector("reference", 2)
         d_min = r.number("d_min", nonnegative=True)
         margin = r.number("obstacle_margin", 0.0, nonnegative=True)
-        waypoints_raw = r._raw("guess_waypoints", [])
-        if not isinstance(waypoints_raw, list) or not all(
-            isinstance(w, list) and len(w) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                        and np.isfinite(v) for v in w) for w in waypoints_raw):
-            raise r.error("guess_waypoints", f"expected a list of [x, y] pairs of finite numbers, got {waypoints_raw!r}")
-        waypoints = np.array(waypoints_raw, dtype=float).reshape(-1, 2)
+        waypoints = _waypoints(r, "guess_waypoints", r._raw("guess_waypoints", []))
+        alternatives_raw = r._raw("guess_alternatives", [])
+        if not isinstance(alternatives_raw, list):
+            raise r.error("guess_alternatives", f"expected a list of waypoint lists, got {alternatives_raw!r}")
+        alternatives = tuple(_waypoints(r, "guess_alternatives", w) for w in alternatives_raw)
         max_iter = r.integer("max_iter", 1000, positive=True)
         tol = r.number("tol", 1e-6, positive=True)
 
@@ -124,7 +129,10 @@ class MPCConfig:
             free_steps = pol.integer("free_steps", 0)
             if not 0 <= free_steps < min_horizon:
                 raise pol.error("free_steps", f"must be in 0..min_horizon-1 = {min_horizon - 1}, got {free_steps}")
-            policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps)
+            arrival = pol.integer("arrival_margin", -1)
+            max_failures = pol.integer("max_failures", 3, positive=True)
+            policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps,
+                                  None if arrival < 0 else arrival, max_failures)
             pol.done()
         r.done()
 
@@ -132,4 +140,14 @@ class MPCConfig:
             arr.flags.writeable = False
         return cls(horizon=horizon, growth=growth, position_weight=q, action_weight=rr, reference=reference,
                    d_min=d_min, obstacle_margin=margin, state_low=low, state_high=high,
-                   guess_waypoints=waypoints, max_iter=max_iter, tol=tol, policy=policy)
+                   guess_waypoints=waypoints, guess_alternatives=alternatives, max_iter=max_iter, tol=tol, policy=policy)
+
+
+def _waypoints(reader: _Reader, key: str, value) -> np.ndarray:
+    if not isinstance(value, list) or not all(
+        isinstance(w, list) and len(w) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                    and np.isfinite(v) for v in w) for w in value):
+        raise reader.error(key, f"expected a list of [x, y] pairs of finite numbers, got {value!r}")
+    out = np.array(value, dtype=float).reshape(-1, 2)
+    out.flags.writeable = False
+    return out

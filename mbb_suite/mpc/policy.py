@@ -33,9 +33,10 @@ class PolicyStep:
     solved: bool              # an NLP was solved at this step (else the plan was replayed)
     status: str               # IPOPT status of that solve ("" when replaying)
     success: bool
-    iterations: int
-    solve_time: float
+    iterations: int           # IPOPT iterations of all solves of this step
+    solve_time: float         # seconds in IPOPT of all solves of this step
     fallback: str             # "" | "extend" (deadline moved) | "cold" (cold full-H re-solve) | "replay" (all failed)
+    nlp_solves: int = 0       # NLP solves at this step (retries included; iterations / solve_time sum them)
 
 
 class MPCPolicy:
@@ -47,9 +48,12 @@ class MPCPolicy:
     planned input; in between it replays the plan's next inputs open loop (``replan_every = 1``, the
     default of the shipped task files, re-solves at every step).
 
-    Horizon (``shrinking``, default true): the first solve uses the task's H and sets a deadline
-    ``D = H`` (env steps); later solves use ``K = max(D - t, min_horizon)``, so Gamma_3 stays at the
-    same absolute time and the shifted previous plan is (nearly) optimal for the new problem. With a
+    Horizon (``shrinking``, default true): the first solve uses the task's H and sets a deadline D
+    (env steps): the step at which that plan first enters Gamma_3 plus ``arrival_margin`` (capped at
+    H; a negative margin means D = H). Later solves use ``K = max(D - t, min_horizon)``, so Gamma_3
+    stays at the same absolute time and the shifted previous plan is (nearly) optimal for the new
+    problem; the short K also makes re-solves cheap (the quadrotor plan arrives after ~45 of its 140
+    steps, and hovering the rest of the way only costs IPOPT iterations). With a
     fixed H (``shrinking = false``) the car never turns into the heading window: the terminal
     constraint is always H steps away and the cost has no heading term.
 
@@ -60,9 +64,10 @@ class MPCPolicy:
     d_min margin the plan was hugging. (``MPCSolver.solve`` keeps them by default, as in (15).)
 
     Failures: a failed warm solve is retried warm with the horizon doubled (the deadline moves: the
-    full system lags the model), then cold from the heuristic guess with the full H (which resets the
-    deadline); if that fails too, the policy replays the last successful plan (past its
-    end, its last input). Every solve is recorded in ``history`` with its IPOPT status.
+    full system lags the model); if that fails too, the policy replays the last successful plan and
+    tries again at the next step. After ``max_failures`` failed steps in a row, or when fewer than
+    ``min_horizon`` planned steps are left, it re-solves cold from the heuristic guess with the full
+    H (which resets the deadline). Past the end of the last plan it holds its last input. Every solve is recorded in ``history`` with its IPOPT status.
 
     ``predicted_states`` / ``predicted_actions`` hold the plan in use (for a Rerun replay);
     ``last_result`` the latest :class:`MPCResult`.
@@ -70,7 +75,8 @@ class MPCPolicy:
 
     def __init__(self, task: "str | task_lib.Task", replan_every: int | None = None,
                  horizon: int | None = None, warm_max_iter: int | None = None, shrinking: bool | None = None,
-                 min_horizon: int | None = None, free_steps: int | None = None,
+                 min_horizon: int | None = None, free_steps: int | None = None, arrival_margin: int | None = None,
+                 max_failures: int | None = None,
                  solver: MPCSolver | None = None):
         self.task = task_lib.load(task)
         config = MPCConfig.from_task(self.task).policy
@@ -83,6 +89,10 @@ class MPCPolicy:
         self.min_horizon = min(int(min_horizon if min_horizon is not None else config.min_horizon),
                                self.solver.horizon)
         self.free_steps = int(config.free_steps if free_steps is None else free_steps)
+        self.max_failures = int(config.max_failures if max_failures is None else max_failures)
+        self.arrival_margin = config.arrival_margin if arrival_margin is None else arrival_margin
+        if self.arrival_margin is not None and self.arrival_margin < 0:
+            self.arrival_margin = None
         self._mid = 0.5 * (self.task.action_high + self.task.action_low)
         self._half = 0.5 * (self.task.action_high - self.task.action_low)
         self._angle = self.task.robot.angle_index
@@ -96,6 +106,7 @@ class MPCPolicy:
         self._since = 0                       # env steps since the plan's first state
         self._calls = 0
         self._deadline = self.solver.horizon
+        self._failures = 0                    # consecutive failed solves
         self.history: list[PolicyStep] = []
 
     @property
@@ -119,7 +130,7 @@ class MPCPolicy:
         due = self._plan is None or step % self.replan_every == 0 or self._since >= self._plan.horizon
         if not due:
             self._since += 1
-            self.history.append(PolicyStep(step, False, "", True, 0, 0.0, ""))
+            self.history.append(PolicyStep(step, False, "", True, 0, 0.0, "", 0))
             return self._plan_action(self._since - 1)
         if self._plan is not None and self._free_angle:
             # Same heading branch as the plan (theta is free in the MPC, wrapped in the obs).
@@ -128,39 +139,67 @@ class MPCPolicy:
         H = self.solver.horizon
         fs = self.free_steps
         fallback = ""
+        spent = [0.0, 0, 0]   # seconds, IPOPT iterations, NLP solves of this step
+
+        def solve(**kw) -> MPCResult:
+            r = self.solver.solve(s, free_steps=fs, **kw)
+            spent[0] += r.solve_time
+            spent[1] += r.iterations
+            spent[2] += 1
+            return r
+
+        def cold() -> MPCResult:
+            r = solve(horizon=H)
+            deadline = self._arrival(r)
+            if r.success and self.shrinking and deadline < H:
+                # Re-solve at once on the deadline's horizon, so the next warm start matches its problem.
+                r2 = solve(warm=r, shift=0, horizon=deadline)
+                r = r2 if r2.success else r
+                deadline = r.horizon
+            self._deadline = step + deadline
+            return r
+
         if self._plan is not None:
             K = max(self._deadline - step, self.min_horizon) if self.shrinking else H
-            result = self.solver.solve(s, warm=self._plan, shift=self._since, horizon=K, free_steps=fs)
+            result = solve(warm=self._plan, shift=self._since, horizon=K)
             if not result.success and K < H:
                 # The deadline is out of reach (the full system lags the model): move it, warm.
                 K2 = min(H, 2 * K)
-                retry = self.solver.solve(s, warm=self._plan, shift=self._since, horizon=K2, free_steps=fs)
+                retry = solve(warm=self._plan, shift=self._since, horizon=K2)
                 fallback = "extend"
                 if retry.success:
                     result = retry
                     self._deadline = step + K2
-            if not result.success:
-                retry = self.solver.solve(s, horizon=H, free_steps=fs)
+            if not result.success and (self._plan.horizon - self._since < self.min_horizon
+                                       or self._failures + 1 >= self.max_failures):
+                # The plan is (nearly) used up or keeps failing: start over, cold, with the full H.
                 fallback = "cold"
-                if retry.success:
-                    result = retry
-                    self._deadline = step + H
+                retry = cold()
+                result = retry if retry.success else result
         else:
-            result = self.solver.solve(s, horizon=H, free_steps=fs)
-            self._deadline = step + H
+            result = cold()
         self.last_result = result
+        self._failures = 0 if result.success else self._failures + 1
         if result.success:
             self._plan, self._since = result, 1
-            self.history.append(PolicyStep(step, True, result.status, True, result.iterations, result.solve_time,
-                                           fallback))
+            self.history.append(PolicyStep(step, True, result.status, True, spent[1], spent[0], fallback, spent[2]))
             return result.actions[0].copy()
-        self.history.append(PolicyStep(step, True, result.status, False, result.iterations, result.solve_time,
-                                       "replay" if self._plan is not None else "none"))
+        self.history.append(PolicyStep(step, True, result.status, False, spent[1], spent[0],
+                                       "replay" if self._plan is not None else "none", spent[2]))
         if self._plan is None:
             # Nothing to replay yet: the failed solve's first input is all there is.
             return np.clip(result.actions[0], self.task.action_low, self.task.action_high)
         self._since += 1
         return self._plan_action(self._since - 1)
+
+    def _arrival(self, result: MPCResult) -> int:
+        """Deadline (steps from the solve) after a full-H cold solve: the plan's first step in Gamma_3
+        plus ``arrival_margin`` (capped at H), or H when the margin is off or the solve failed."""
+        H = result.horizon
+        if self.arrival_margin is None or not result.success:
+            return H
+        inside = [k for k in range(H + 1) if self.solver.in_terminal_set(result.states[k])]
+        return H if not inside else int(min(H, max(inside[0] + self.arrival_margin, self.min_horizon)))
 
     def _plan_action(self, k: int) -> np.ndarray:
         return self._plan.actions[min(k, self._plan.horizon - 1)].copy()

@@ -57,11 +57,12 @@ class MPCResult:
     actions: np.ndarray       # (H, 2), physical units
     lambdas: np.ndarray       # (H+1, M, 4)
     cost: float
-    solve_time: float         # wall-clock seconds of the IPOPT call
-    iterations: int
+    solve_time: float         # wall-clock seconds of the IPOPT call(s)
+    iterations: int           # IPOPT iterations (summed over the attempts)
     initial_state: np.ndarray
     warm: bool                # whether the solve started from a previous solution
     max_violation: float      # largest constraint / bound violation of the returned point
+    attempts: list = field(default_factory=list)   # IPOPT status of every start tried (alternative guesses)
     _w: np.ndarray = field(repr=False, default=None)
     _lam_x: np.ndarray = field(repr=False, default=None)
     _lam_g: np.ndarray = field(repr=False, default=None)
@@ -235,7 +236,7 @@ class MPCSolver:
         for k in range(K, self.horizon):
             X[k + 1] = models.euler_step(self.model, X[k], U[k], self.task.dt)
 
-    def initial_guess(self, s0: np.ndarray, horizon: int | None = None) -> np.ndarray:
+    def initial_guess(self, s0: np.ndarray, horizon: int | None = None, waypoints: np.ndarray | None = None) -> np.ndarray:
         """Cold-start guess: a path from ``p0`` through ``guess_waypoints`` to ``p_ref`` at uniform speed,
         its heading / finite-difference velocities, hover or path-following inputs, and for each
         obstacle the dual ``lambda = e_i`` of its most separating face."""
@@ -243,7 +244,8 @@ class MPCSolver:
         K = H if horizon is None else int(horizon)
         pos = self._pos
         s0 = np.asarray(s0, dtype=float)
-        pts = np.vstack([s0[pos], cfg.guess_waypoints, cfg.reference])
+        waypoints = cfg.guess_waypoints if waypoints is None else np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        pts = np.vstack([s0[pos], waypoints, cfg.reference])
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
         t = np.linspace(0.0, arc[-1], K + 1)
@@ -342,8 +344,20 @@ class MPCSolver:
             args.update(x0=w0)
         t0 = time.perf_counter()
         sol = solver(**args)
-        elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        attempts = [str(stats.get("return_status", "unknown"))]
+        iterations = int(stats.get("iter_count", -1))
+        if warm is None and guess is None and not stats.get("success", False):
+            # Cold start failed: try the task's alternative guesses (other ways around the obstacles).
+            for waypoints in self.config.guess_alternatives:
+                args.update(x0=self.initial_guess(s0, K, waypoints))
+                sol = solver(**args)
+                stats = solver.stats()
+                attempts.append(str(stats.get("return_status", "unknown")))
+                iterations += int(stats.get("iter_count", 0))
+                if stats.get("success", False):
+                    break
+        elapsed = time.perf_counter() - t0
         w = np.array(sol["x"]).ravel()
         X, U, L = self._unpack(w)
         g = np.array(sol["g"]).ravel()
@@ -353,8 +367,8 @@ class MPCSolver:
             status=str(stats.get("return_status", "unknown")), success=bool(stats.get("success", False)),
             states=X[:K + 1].copy(), actions=U[:K].copy(), lambdas=L[:K + 1].copy(),
             cost=float(sol["f"]) / scale, solve_time=elapsed,
-            iterations=int(stats.get("iter_count", -1)), initial_state=s0, warm=warm is not None,
-            max_violation=viol, _w=w, _lam_x=np.array(sol["lam_x"]).ravel(), _lam_g=np.array(sol["lam_g"]).ravel(),
+            iterations=iterations, initial_state=s0, warm=warm is not None,
+            max_violation=viol, attempts=attempts, _w=w, _lam_x=np.array(sol["lam_x"]).ravel(), _lam_g=np.array(sol["lam_g"]).ravel(),
         )
 
     # ------------------------------------------------------------------------------------------

@@ -42,8 +42,8 @@ class MLPValue(nn.Module):
         return self(torch.from_numpy(obs)).squeeze(-1).numpy().astype(np.float64)
 
 
-def fit_mlp(obs: np.ndarray, labels: np.ndarray, *, holdout: float = 0.2, epochs: int = 200,
-            batch_size: int = 256, lr: float = 1e-3, seed: int = 0, progress: bool = True,
+def fit_mlp(obs: np.ndarray, labels: np.ndarray, *, holdout: float = 0.2, epochs: int = 300,
+            batch_size: int = 256, lr: float = 3e-3, seed: int = 0, progress: bool = True,
             hidden: tuple[int, ...] = (64, 64)) -> tuple[MLPValue, dict]:
     """Fit :class:`MLPValue` by MSE regression with a seeded held-out split.
 

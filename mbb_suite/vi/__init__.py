@@ -517,6 +517,7 @@ def save(result: VIResult, path: "str | Path") -> Path:
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
+        os.chmod(tmp, 0o644)                  # mkstemp makes it 0600; an artifact is meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

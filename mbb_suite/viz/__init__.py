@@ -6,7 +6,7 @@ it); it imports ``rerun-sdk`` lazily, so ``import mbb_suite.viz`` stays cheap.
 
 from __future__ import annotations
 
-__all__ = ["record_episodes", "run_episode", "write_recording", "random_policy", "POLICIES"]
+__all__ = ["record_episodes", "run_episode", "write_recording"]
 
 
 def __getattr__(name):

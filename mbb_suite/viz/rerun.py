@@ -39,7 +39,7 @@ entity and episode. Each recording uses its own ``rr.RecordingStream`` (no globa
 file is written to a temporary file beside ``out`` and moved into place with ``os.replace``.
 
 Policies are callables ``obs -> action`` (``action`` in ``[-1, 1]^2``); a policy with a ``reset()``
-method has it called before every episode. :data:`POLICIES` maps the names ``--policy`` accepts
+method has it called before every episode. ``mbb_suite.experiments.policies.make_policy`` resolves the names ``--policy`` accepts
 to factories ``(env, seed) -> policy``; later stages add theirs there.
 
 Seeding: episode ``k`` is ``env.reset(seed=seed + k)``; the policy factory gets ``seed`` once.
@@ -63,15 +63,15 @@ import rerun.blueprint as rrb
 from mbb_suite import envs
 from mbb_suite import task as task_lib
 from mbb_suite.envs.base import EVENTS, MBBEnv
+from mbb_suite.experiments.policies import make_policy
 
 __all__ = [
-    "EpisodeRecord", "POLICIES", "Policy", "PolicyFactory", "TIMELINE", "poses", "random_policy", "run_episode",
+    "EpisodeRecord", "Policy", "TIMELINE", "poses", "run_episode",
     "write_recording", "record_episodes", "add_replay_parser", "run_replay",
 ]
 
 TIMELINE = "step"
 Policy = Callable[[np.ndarray], Any]
-PolicyFactory = Callable[[MBBEnv, int], Policy]
 
 _WALL = (150, 150, 160, 255)
 _OBSTACLE = (200, 120, 60, 255)
@@ -84,22 +84,6 @@ _HIT = (230, 40, 40, 255)
 _PATH = (40, 190, 220, 255)
 _PREDICTED = (220, 60, 220, 255)
 _REGION_THICKNESS = 0.01
-
-
-# --- policies ---------------------------------------------------------------------------------------
-
-def random_policy(env: MBBEnv, seed: int) -> Policy:
-    """Uniform actions in ``[-1, 1]^2`` from ``np.random.default_rng(seed)`` (independent of ``obs``)."""
-    rng = np.random.default_rng(seed)
-    shape = env.action_space.shape
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return rng.uniform(-1.0, 1.0, size=shape).astype(np.float32)
-
-    return policy
-
-
-POLICIES: dict[str, PolicyFactory] = {"random": random_policy}
 
 
 # --- running episodes -------------------------------------------------------------------------------
@@ -122,6 +106,7 @@ class EpisodeRecord:
     actions: np.ndarray
     rewards: np.ndarray
     events: list[str]
+    plans: np.ndarray | None = None   # (T, K, 2) planned positions of a planning policy at each step
 
     @property
     def steps(self) -> int:
@@ -153,8 +138,11 @@ def run_episode(env: MBBEnv, policy: Policy, seed: int | None = None, index: int
     obs, info = env.reset(seed=seed)
     states, rays = [info["state"].copy()], [_rays(env, info["state"])]
     actions, rewards, events = [], [], []
+    plans = [] if hasattr(policy, "predicted_states") else None   # e.g. the MPC expert's plan
     while True:
         action = np.asarray(policy(obs), dtype=np.float64)
+        if plans is not None and policy.predicted_states is not None:
+            plans.append(env.task.position(np.asarray(policy.predicted_states)))
         obs, reward, terminated, truncated, info = env.step(action)
         actions.append(np.clip(action, -1.0, 1.0))   # what the env applied
         rewards.append(float(reward))
@@ -169,7 +157,14 @@ def run_episode(env: MBBEnv, policy: Policy, seed: int | None = None, index: int
         index=index, seed=seed, states=np.array(states), ray_origins=np.array([r[0] for r in rays]),
         ray_directions=np.array([r[1] for r in rays]), ray_distances=np.array([r[2] for r in rays]),
         actions=np.array(actions).reshape(-1, 2), rewards=np.array(rewards), events=events,
+        plans=_pad_plans(plans) if plans else None,
     )
+
+
+def _pad_plans(plans: list[np.ndarray]) -> np.ndarray:
+    """Stack plans of varying length (a shrinking horizon) by repeating each one's last point."""
+    k = max(len(p) for p in plans)
+    return np.stack([np.concatenate([p, np.repeat(p[-1:], k - len(p), axis=0)]) for p in plans])
 
 
 # --- geometry -----------------------------------------------------------------------------------------
@@ -435,22 +430,12 @@ def write_recording(env: MBBEnv, episodes: Sequence[EpisodeRecord], out: str | o
     return out
 
 
-def _resolve_policy(policy: "str | Policy", env: MBBEnv, seed: int) -> Policy:
-    if isinstance(policy, str):
-        if policy not in POLICIES:
-            raise ValueError(f"unknown policy {policy!r}: expected one of {sorted(POLICIES)} or a callable")
-        return POLICIES[policy](env, seed)
-    if not callable(policy):
-        raise TypeError(f"policy must be a registered name or a callable obs -> action, got {policy!r}")
-    return policy
-
-
 def record_episodes(task: "str | os.PathLike | task_lib.Task", policy: "str | Policy", episodes: int,
                     out: str | os.PathLike, seed: int = 0,
                     predicted_paths: Sequence[np.ndarray | None] | None = None) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``task`` with ``policy`` and write them to the ``.rrd`` file ``out``.
 
-    ``policy`` is a name of :data:`POLICIES` (its factory gets ``(env, seed)``) or a callable
+    ``policy`` is a name or model path for ``make_policy`` (its factory gets ``(env, seed)``) or a callable
     ``obs -> action``. Episode ``k`` starts from ``env.reset(seed=seed + k)``. Returns a summary:
     ``path``, ``task``, ``episodes`` (count), ``seeds``, ``steps`` (env steps per episode),
     ``total_steps``, ``frames`` (ticks on the ``step`` timeline, ``total_steps + episodes``),
@@ -460,8 +445,12 @@ def record_episodes(task: "str | os.PathLike | task_lib.Task", policy: "str | Po
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     env = envs.make(task)
     try:
-        pol = _resolve_policy(policy, env, seed)
+        if not (callable(policy) or isinstance(policy, (str, os.PathLike))):
+            raise TypeError(f"policy must be a name, a model path or a callable obs -> action, got {policy!r}")
+        pol = make_policy(str(policy) if isinstance(policy, os.PathLike) else policy, env, seed)
         records = [run_episode(env, pol, seed=seed + k, index=k) for k in range(int(episodes))]
+        if predicted_paths is None and any(ep.plans is not None for ep in records):
+            predicted_paths = [ep.plans for ep in records]
         path = write_recording(env, records, out, predicted_paths)
     finally:
         env.close()
@@ -493,7 +482,8 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
                     "(open it with `rerun FILE`).")
     parser.add_argument("--task", required=True,
                         help=f"task name ({', '.join(task_lib.available())}) or path to a task .toml")
-    parser.add_argument("--policy", default="random", choices=sorted(POLICIES), help="policy (default: random)")
+    parser.add_argument("--policy", default="random",
+                        help="random | vi-greedy | mpc (its plan is drawn) | path to a model.zip or run dir")
     parser.add_argument("--episodes", type=_positive_int, default=1, help="number of episodes (default: 1)")
     parser.add_argument("--seed", type=int, default=0, help="episode k resets with seed + k (default: 0)")
     parser.add_argument("--out", default=None, help="output .rrd file (default: runs/<task>.rrd)")

@@ -1,0 +1,94 @@
+"""``mbb-suite fit``: build the MLP V^M (D7 b) from VI samples or a labelled MPC dataset.
+
+VI source: ``n`` states drawn uniformly from the VI grid box, rejecting those whose robot overlaps an
+obstacle or a wall; each is labelled with the VI value (grid interpolation) and its 8 rays are cast
+in the MuJoCo scene with the robot teleported there (paper_spec §6). MPC source: the ``.npz`` that
+``mbb-suite mpc`` writes (observations with rendered rays and discounted-return labels).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mbb_suite
+from mbb_suite import task as task_lib
+from mbb_suite.paths import data_dir
+from mbb_suite.value import fit_mlp, render_observations, sample_free_states, save_mlp
+
+
+def vi_dataset(vi_path: "str | Path", task, n: int, seed: int, gamma: float | None = None,
+               progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Observations (rays rendered in MuJoCo) and VI labels of ``n`` free states."""
+    from mbb_suite import vi
+
+    task = task_lib.load(task)
+    result = vi.load(vi_path, task, gamma)
+    grid = result.grid
+    states = sample_free_states(task, np.array(grid.low), np.array(grid.high), n, seed)
+    obs, kept = render_observations(task, states, progress)
+    labels = result.value(states[kept])
+    return obs, labels, dict(result.metadata)
+
+
+def mpc_dataset(path: "str | Path", task, gamma: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Observations and labels of a labelled MPC dataset (``mbb-suite mpc``)."""
+    import json
+
+    from mbb_suite.value import check_metadata
+
+    with np.load(path, allow_pickle=False) as data:
+        for key in ("observations", "labels", "metadata"):
+            if key not in data.files:
+                raise ValueError(f"{path}: field '{key}': missing from the MPC dataset")
+        metadata = json.loads(str(data["metadata"]))
+        check_metadata(metadata, str(path), task, gamma)
+        return data["observations"], data["labels"], metadata
+
+
+def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, data_path=None, n: int = 50_000,
+        epochs: int = 300, seed: int = 0, gamma: float = 0.998, progress: bool = True) -> tuple[Path, dict]:
+    task = task_lib.load(task)
+    start = time.time()
+    if source == "vi":
+        vi_path = Path(vi_path or data_dir("baselines") / f"vi_{task.name}.npz")
+        obs, labels, origin = vi_dataset(vi_path, task, n, seed, gamma, progress)
+        origin_path = vi_path
+    elif source == "mpc":
+        data_path = Path(data_path or data_dir("baselines") / f"mpc_{task.name}.npz")
+        obs, labels, origin = mpc_dataset(data_path, task, gamma)
+        origin_path = data_path
+    else:
+        raise ValueError(f"unknown V^M source {source!r}, expected 'vi' or 'mpc'")
+    model, metrics = fit_mlp(obs, labels, epochs=epochs, seed=seed, progress=progress)
+    metadata = {"task": task.name, "task_hash": task.hash, "gamma": gamma, "dt": task.dt, "source": source,
+                "origin": str(origin_path), "origin_metadata": origin, "n_samples": int(len(labels)),
+                "fit": metrics, "seconds": round(time.time() - start, 1), "version": mbb_suite.__version__}
+    out = Path(out or data_dir("baselines") / f"vm_{source}_{task.name}.pt")
+    save_mlp(out, model, metadata)
+    return out, metrics
+
+
+def add_fit_parser(subparsers) -> None:
+    p = subparsers.add_parser("fit", help="train the MLP V^M on VI samples or a labelled MPC dataset")
+    p.add_argument("--task", required=True)
+    p.add_argument("--source", choices=["vi", "mpc"], default="vi")
+    p.add_argument("--vi", help="VI artifact (default baselines/vi_<task>.npz)")
+    p.add_argument("--data", help="MPC dataset (default baselines/mpc_<task>.npz)")
+    p.add_argument("--n", type=int, default=50_000, help="VI samples (paper: 50,000 for the car)")
+    p.add_argument("--epochs", type=int, default=300)
+    p.add_argument("--gamma", type=float, default=0.998)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="default baselines/vm_<source>_<task>.pt")
+    p.set_defaults(func=_run_fit)
+
+
+def _run_fit(args) -> int:
+    out, m = fit(args.task, args.source, args.out, vi_path=args.vi, data_path=args.data, n=args.n,
+                 epochs=args.epochs, seed=args.seed, gamma=args.gamma)
+    print(f"V^M fit on {m['n_train']} samples: train MSE {m['train_mse']:.1f} R^2 {m['train_r2']:.3f} | "
+          f"held-out ({m['n_test']}) MSE {m['test_mse']:.1f} R^2 {m['test_r2']:.3f}")
+    print(f"wrote {out}")
+    return 0
