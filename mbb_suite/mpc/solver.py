@@ -1,18 +1,27 @@
 """Appendix problem (15) as one CasADi NLP solved by IPOPT.
 
-Decision vector ``w = [s_0..s_H, a_0..a_{H-1}, lambda_0^(1..M)..lambda_H^(1..M)]`` (step-major), the
-initial state is the NLP parameter. Constraints, in this order (the order matters for shifting the
-multipliers of a warm start):
+Decision vector ``w = [s_0..s_H, a_0..a_{H-1}, lambda_0^(1..M)..lambda_H^(1..M)]`` (step-major); the
+NLP parameters are the initial state and the per-step cost weights. Constraints, in this order (the
+order matters for shifting the multipliers of a warm start):
 
 1. ``s_0 = s_initial``;
 2. Euler dynamics ``s_{k+1} = s_k + T_s f(s_k, a_k)``, k = 0..H-1, with ``T_s = task.dt``;
 3. for every step k = 0..H and obstacle m: ``(A p_k - b)^T lambda_k^(m) >= d_min`` and
-   ``||A^T lambda_k^(m)||_2^2 <= 1`` (the squared norm: same set, smooth at 0);
-4. the nonlinear part of the terminal set Gamma_3 (car: goal disc and heading window
-   ``cos(theta_H - theta_g) >= cos(tol)``).
+   ``||A^T lambda_k^(m)||_2^2 <= 1`` (the squared norm: the same set, smooth at 0);
+4. Gamma_3 at the last step: the goal disc ``||p - c||^2 <= r^2`` and, for the car's free heading,
+   ``cos(theta - theta_g) >= cos(tol)`` (= ``|wrap(theta - theta_g)| <= tol``); written for every
+   step and switched on through ``lbg``/``ubg`` at the active horizon only.
 
-Simple bounds carry Delta (``a_k``), S~ (``s_k``), ``lambda >= 0`` and the box parts of Gamma_3.
-The NLP is built once per (task, horizon); each solve only passes ``s_initial`` and the initial guess.
+Simple bounds carry Delta (``a_k``), S~ (``s_k``), ``lambda >= 0`` and the box parts of Gamma_3
+(the quadrotor's goal box and pitch window). Cost: ``sum_k gamma^(k+1) e_k^T Q e_k + a_k^T R a_k +
+gamma^(H+1) e_H^T Q e_H`` times the constant ``1 / (gamma^(H+1) max Q)`` (same minimiser; keeps IPOPT's
+objective O(1)).
+
+The NLP is built once per (task, H). ``solve(..., horizon=K)`` with K < H solves exactly the K-step
+problem (15) in the same NLP: the steps past K get zero cost weights, no constraints, fixed inputs
+and zero duals (IPOPT removes fixed variables). Two IPOPT instances share the NLP: a cold one and a
+warm one (``warm_start_init_point``, adaptive barrier update) fed with the shifted primal-dual
+solution of the previous solve.
 """
 
 from __future__ import annotations

@@ -86,6 +86,9 @@ def add_fit_parser(subparsers) -> None:
 
 
 def _run_fit(args) -> int:
+    import torch
+
+    torch.set_num_threads(1)   # a 64-64 MLP gains nothing from threads; two oversubscribe 2 cores
     out, m = fit(args.task, args.source, args.out, vi_path=args.vi, data_path=args.data, n=args.n,
                  epochs=args.epochs, seed=args.seed, gamma=args.gamma)
     print(f"V^M fit on {m['n_train']} samples: train MSE {m['train_mse']:.1f} R^2 {m['train_r2']:.3f} | "

@@ -1,0 +1,96 @@
+"""V^M behind one interface: grid and MLP forms, metadata checks, the shipped car artifact's quality."""
+
+import numpy as np
+import pytest
+import torch
+
+from mbb_suite import task as task_lib, value, vi
+from mbb_suite.paths import TASKS, data_dir
+from mbb_suite.value.fit import vi_dataset
+
+VI_CAR = data_dir("baselines") / "vi_car.npz"
+VM_CAR = data_dir("baselines") / "vm_vi_car.pt"
+
+
+def test_grid_value_interpolates_the_vi_solution_and_ignores_rays():
+    vm = value.load(VI_CAR, task="car", gamma=0.998)
+    result = vi.load(VI_CAR, "car", 0.998)
+    rng = np.random.default_rng(0)
+    obs = np.concatenate([rng.uniform([-4, -4, -np.pi], [4, 4, np.pi], (64, 3)), rng.uniform(0, 10, (64, 8))], 1)
+    np.testing.assert_allclose(vm.predict(obs), result.value(obs[:, :3]), rtol=1e-5, atol=1e-3)
+    other = obs.copy()
+    other[:, 3:] = 0.5
+    np.testing.assert_array_equal(vm.predict(obs), vm.predict(other))
+    assert vm(torch.zeros(5, 11)).shape == (5, 1) and vm.metadata["form"] == "grid"
+
+
+def test_shipped_mlp_vm_generalises_to_fresh_states():
+    """The D7(b) gate on the shipped artifact: R^2 >= 0.9 on states it never saw (new seed),
+    their rays rendered in MuJoCo now, labelled by the VI solution."""
+    vm = value.load(VM_CAR, task="car", gamma=0.998)
+    obs, labels, _ = vi_dataset(VI_CAR, "car", 4000, seed=12345, gamma=0.998, progress=False)
+    pred = vm.predict(obs)
+    r2 = 1 - np.mean((pred - labels) ** 2) / np.var(labels)
+    assert r2 >= 0.9, r2
+    assert vm.metadata["fit"]["test_r2"] >= 0.9 and vm.metadata["source"] == "vi"
+
+
+def test_metadata_mismatch_names_the_field(tmp_path):
+    with pytest.raises(ValueError, match="field 'task'"):
+        value.load(VM_CAR, task="quadrotor")
+    with pytest.raises(ValueError, match="field 'gamma'"):
+        value.load(VM_CAR, task="car", gamma=0.99)
+    with pytest.raises(ValueError, match="field 'gamma'"):
+        value.load(VI_CAR, task="car", gamma=0.99)
+    changed = tmp_path / "car.toml"
+    changed.write_text((TASKS / "car.toml").read_text().replace("goal = 1000.0", "goal = 900.0"))
+    with pytest.raises(ValueError, match="field 'task_hash'"):
+        value.load(VM_CAR, task=task_lib.load(changed))
+    with pytest.raises(FileNotFoundError, match="mbb-suite vi"):
+        value.load(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.json"
+    junk.write_text("{}")
+    with pytest.raises(ValueError, match="unknown V\\^M artifact type"):
+        value.load(junk)
+
+
+def test_solver_tables_do_not_change_the_task_hash(tmp_path):
+    changed = tmp_path / "car.toml"
+    changed.write_text((TASKS / "car.toml").read_text().replace("tolerance = 0.5", "tolerance = 0.25"))
+    assert task_lib.load(changed).hash == task_lib.load("car").hash
+    assert task_lib.load(changed).extra["vi"]["tolerance"] == 0.25
+
+
+def test_fit_recovers_a_smooth_function_and_round_trips(tmp_path):
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (3000, 11)).astype(np.float32)
+    labels = 300 * np.sin(2 * obs[:, 0]) + 200 * obs[:, 1] * obs[:, 2] + 50 * obs[:, 5]
+    model, metrics = value.fit_mlp(obs, labels, epochs=60, progress=False)
+    assert metrics["test_r2"] > 0.97 and metrics["n_test"] == 600
+    meta = {"task": "car", "task_hash": task_lib.load("car").hash, "gamma": 0.998, "dt": 0.05, "source": "vi"}
+    path = value.save_mlp(tmp_path / "vm.pt", model, meta)
+    loaded = value.load(path, task="car", gamma=0.998)
+    np.testing.assert_allclose(loaded.predict(obs[:50]), model.predict(obs[:50]), rtol=1e-6)
+    with pytest.raises(ValueError, match="needs 'source'"):
+        value.save_mlp(tmp_path / "bad.pt", model, {k: v for k, v in meta.items() if k != "source"})
+
+
+def test_fit_rejects_bad_data():
+    with pytest.raises(ValueError, match="finite"):
+        value.fit_mlp(np.full((10, 3), np.nan), np.zeros(10), epochs=1, progress=False)
+    with pytest.raises(ValueError, match="labels"):
+        value.fit_mlp(np.zeros((10, 3)), np.zeros(9), epochs=1, progress=False)
+
+
+def test_rendered_observations_match_the_env():
+    states = value.sample_free_states("car", np.array([-4.5, -4.5, -3.0]), np.array([4.5, 4.5, 3.0]), 50, seed=3)
+    t = task_lib.load("car")
+    assert not t.in_obstacle(t.position(states), margin=t.params["radius"]).any()
+    obs, kept = value.render_observations("car", states, progress=False)
+    from mbb_suite import envs
+
+    env = envs.make("car")
+    for i in (0, 17, 49):
+        if i in kept:
+            expected, _ = env.reset(options={"state": states[i]})
+            np.testing.assert_array_equal(obs[list(kept).index(i)], expected)
