@@ -62,6 +62,11 @@ class RunConfig:
         lam = f"lam{self.lam:g}" if self.algo == "ppo" else "lam-"
         return f"{self.algo}-{self.variant}-{lam}"
 
+    @property
+    def label(self) -> str:
+        """``<out>/<task>/<cell>/seed<k>`` without loading the task (for reports)."""
+        return f"{self.out}/{Path(self.task).stem}/{self.cell}/seed{self.seed}"
+
     def run_dir(self) -> Path:
         return Path(self.out) / task_lib.load(self.task).name / self.cell / f"seed{self.seed}"
 

@@ -1,0 +1,61 @@
+"""Learning curves from results trees: mean +- std over seeds of ``progress.csv`` columns."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+
+def load_cell(cell_dir: "str | Path", column: str = "mean_return") -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(timesteps, values (seeds x T), seed names)`` of one cell, truncated to the shortest seed.
+
+    Only finished seeds (``DONE``) and running ones with rows are read; empty cells raise ``ValueError``."""
+    runs = []
+    for seed_dir in sorted(Path(cell_dir).glob("seed*")):
+        path = seed_dir / "progress.csv"
+        if not path.exists():
+            continue
+        with path.open() as fh:
+            rows = [r for r in csv.DictReader(fh) if r[column] not in ("", "nan")]
+        if rows:
+            runs.append((seed_dir.name, np.array([int(r["timesteps"]) for r in rows]),
+                         np.array([float(r[column]) for r in rows])))
+    if not runs:
+        raise ValueError(f"{cell_dir}: no progress rows with {column!r}")
+    n = min(len(t) for _, t, _ in runs)
+    return runs[0][1][:n], np.stack([v[:n] for _, _, v in runs]), [name for name, _, _ in runs]
+
+
+def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = "mean_return",
+               title: str = "", ylabel: str = "average return (last 100 episodes)") -> Path:
+    """Plot mean +- std bands of ``column`` for labelled cells and write ``out`` (PNG) and ``out.csv``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    table = []
+    for label, cell in cells.items():
+        steps, values, seeds = load_cell(cell, column)
+        mean, std = values.mean(axis=0), values.std(axis=0)
+        ax.plot(steps / 1000, mean, label=f"{label} ({len(seeds)} seeds)")
+        ax.fill_between(steps / 1000, mean - std, mean + std, alpha=0.2)
+        table += [(label, int(s), float(m), float(d), len(seeds)) for s, m, d in zip(steps, mean, std)]
+    ax.set_xlabel("training samples (x1000)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    with out.with_suffix(".csv").open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["cell", "timesteps", "mean", "std", "seeds"])
+        writer.writerows(table)
+    return out

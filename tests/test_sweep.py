@@ -1,0 +1,66 @@
+"""Sweeps: every cell of the file runs on each backend; a failing cell is reported, not fatal."""
+
+import pytest
+
+from mbb_suite.experiments.sweep import load_sweep, run_sweep
+from mbb_suite.task import TaskError
+
+SWEEP = """
+name = "tiny"
+tasks = ["car"]
+algos = ["ppo"]
+variants = ["baseline", "vi-fixed"]
+lams = [1.0]
+seeds = [0]
+timesteps = 256
+eval_every = 256
+eval_episodes = 1
+[overrides.ppo]
+n_steps = 256
+n_epochs = 1
+"""
+
+
+def _write(tmp_path, text=SWEEP):
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_tiny_sweep_builds_the_results_tree(tmp_path, backend, monkeypatch):
+    monkeypatch.setenv("RAY_DISABLE_USAGE_STATS", "1")
+    broken = tmp_path / "broken.toml"
+    broken.write_text('name = "broken"\n')
+    # The broken task's cells fail (and are reported); the car's finish.
+    sweep = load_sweep(_write(tmp_path, SWEEP.replace('tasks = ["car"]', f'tasks = ["car", "{broken}"]')))
+    out = tmp_path / "results"
+    results = run_sweep(sweep, backend=backend, workers=2, out=str(out), progress=False)
+    status = {"/".join(r["cell"].split("/")[-3:-1]): r["status"] for r in results}
+    assert status == {"car/ppo-baseline-lam1": "done", "car/ppo-vi-fixed-lam1": "done",
+                      "broken/ppo-baseline-lam1": "failed", "broken/ppo-vi-fixed-lam1": "failed"}
+    assert all("TaskError" in r["error"] and "broken.toml" in r["error"] for r in results if r["status"] == "failed")
+    for cell in ("ppo-baseline-lam1", "ppo-vi-fixed-lam1"):
+        run = out / "car" / cell / "seed0"
+        assert (run / "DONE").exists() and (run / "model.zip").exists() and (run / "progress.csv").exists()
+    again = run_sweep(sweep, backend=backend, workers=2, out=str(out), progress=False)
+    assert sorted(r["status"] for r in again) == ["failed", "failed", "skipped", "skipped"]
+
+
+def test_sweep_cells_cover_the_product(tmp_path):
+    text = SWEEP.replace('algos = ["ppo"]', 'algos = ["ppo", "td3"]').replace("lams = [1.0]", "lams = [1.0, 0.95]")
+    text = text.replace('variants = ["baseline", "vi-fixed", "mpc-fixed"]', 'variants = ["baseline", "vi-update"]')
+    cells = load_sweep(_write(tmp_path, text)).cells()
+    names = sorted(c.cell for c in cells)
+    assert names == ["ppo-baseline-lam0.95", "ppo-baseline-lam1", "ppo-vi-update-lam0.95", "ppo-vi-update-lam1",
+                     "td3-baseline-lam-"]
+
+
+@pytest.mark.parametrize("old, new, field", [
+    ('algos = ["ppo"]', 'algos = ["a2c"]', "algos"),
+    ("seeds = [0]", 'seeds = ["zero"]', "seeds"),
+    ('name = "tiny"', 'name = "tiny"\nbudget = 3', "budget"),
+])
+def test_bad_sweep_file_names_the_field(tmp_path, old, new, field):
+    with pytest.raises(TaskError, match=f"'{field}'"):
+        load_sweep(_write(tmp_path, SWEEP.replace(old, new)))
