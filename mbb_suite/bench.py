@@ -49,6 +49,9 @@ class Options:
     repeats: int = 3
     warmup: float = 0.3       # seconds of warm-up (and step-count calibration) per loop
     seed: int = 0
+    vi_quick: bool = False    # vi: only the car default grid
+    vi_no_quadrotor: bool = False   # vi: skip the quadrotor 6-D solve
+    ppo_iters: int = 3        # ppo: PPO iterations (n_steps each) per timed repeat
 
 
 @dataclass(frozen=True)
@@ -345,6 +348,197 @@ def _bench_env(opts: Options) -> dict:
     return result
 
 
+# --- vi benchmark ---------------------------------------------------------------------------------
+
+VI_TARGETS = {"car default": 2.0, "car 101x101x72": 60.0, "quadrotor default": 600.0}   # s, total solve
+VI_STRETCH = {"quadrotor default": 120.0}
+
+
+def _vi_case(task: str, grid_size, gamma: float) -> dict[str, Any]:
+    """One full :func:`mbb_suite.vi.solve` (tables + sweeps + final residual) with wall and CPU time."""
+    from mbb_suite import vi
+
+    c0, t0 = time.process_time(), time.perf_counter()
+    result = vi.solve(task, gamma, grid_size=grid_size, progress=False)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    m, sweeps = result.metadata, result.history[:, 2]
+    settings = vi.read_settings(task, grid_size)
+    return {"grid": list(result.grid.size), "nodes": result.grid.n_nodes,
+            "free_nodes": int((result.events == vi.NONE).sum()), "actions": len(settings.action_grid()),
+            "table_seconds": float(m["table_seconds"]), "sweeps": int(m["sweeps"]),
+            "sweep_seconds_mean": float(sweeps.mean()) if len(sweeps) else 0.0,
+            "sweep_seconds_median": float(np.median(sweeps)) if len(sweeps) else 0.0,
+            "sweeps_seconds": float(sweeps.sum()),
+            "other_seconds": float(m["seconds"] - m["table_seconds"] - sweeps.sum()),   # final residual(s)
+            "solve_seconds": float(m["seconds"]), "wall_seconds": wall, "cpu_share": cpu / wall,
+            "converged": bool(m["converged"]), "residual": float(m["residual"])}
+
+
+@benchmark("vi", "value-iteration solve time: car default grid, car 101x101x72, quadrotor 6-D default grid")
+def _bench_vi(opts: Options) -> dict:
+    import numba
+
+    from mbb_suite import vi
+
+    gamma = vi.DEFAULT_GAMMA
+    cases = [("car default", "car", None, opts.repeats)]
+    if not opts.vi_quick:
+        cases.append(("car 101x101x72", "car", (101, 101, 72), 1))
+        if not opts.vi_no_quadrotor:
+            cases.append(("quadrotor default", "quadrotor", None, 1))
+    # warm-up: a tiny solve per robot compiles (or loads from numba's cache) every kernel it will use
+    warm = {}
+    for task, size in (("car", (5, 5, 4)), ("quadrotor", (3, 3, 3, 3, 3, 3))):
+        if any(t == task for _, t, _, _ in cases):
+            t0 = time.perf_counter()
+            vi.solve(task, gamma, grid_size=size, progress=False, max_sweeps=2)
+            warm[task] = time.perf_counter() - t0
+    result: dict[str, Any] = {"gamma": gamma, "warmup_seconds": warm, "targets": VI_TARGETS,
+                              "stretch_targets": VI_STRETCH, "cases": {}}
+    rows = []
+    for label, task, size, repeats in cases:
+        runs = [_vi_case(task, size, gamma) for _ in range(repeats)]
+        best = min(runs, key=lambda r: r["wall_seconds"])
+        best["all_wall_seconds"] = [r["wall_seconds"] for r in runs]
+        target, stretch = VI_TARGETS[label], VI_STRETCH.get(label)
+        best["target_seconds"], best["pass"] = target, best["wall_seconds"] <= target
+        verdict = f"{'PASS' if best['pass'] else 'MISS'} (<= {target:g} s)"
+        if stretch is not None:
+            best["stretch_seconds"], best["stretch_pass"] = stretch, best["wall_seconds"] <= stretch
+            verdict += f", stretch {'PASS' if best['stretch_pass'] else 'MISS'} (<= {stretch:g} s)"
+        result["cases"][label] = best
+        rows.append([label, "x".join(map(str, best["grid"])), f"{best['free_nodes']:,}", str(best["actions"]),
+                     f"{best['table_seconds']:.2f}", str(best["sweeps"]), f"{1e3 * best['sweep_seconds_mean']:.1f}",
+                     f"{best['sweeps_seconds']:.2f}", f"{best['other_seconds']:.2f}", f"{best['wall_seconds']:.2f}",
+                     f"{best['cpu_share']:.0%}", "yes" if best["converged"] else "NO", verdict])
+        print(f"  {label}: {best['wall_seconds']:.2f} s", flush=True)
+    print(f"value iteration (gamma {gamma}, numba {numba.__version__}; car default best of {opts.repeats}, "
+          f"others one run; times in s)")
+    print(_table(["case", "grid", "free nodes", "acts", "tables", "sweeps", "ms/sweep", "sweeps_s", "resid_s",
+                  "total", "cpu", "conv", "target"], rows))
+    print("warm-up (numba compile or cache load, tiny solve): "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in warm.items())
+          + "; total = wall of vi.solve (tables + sweeps + final Bellman residual); cpu = CPU/wall of it")
+    busy = {k: {"cpu_share_best": v["cpu_share"]} for k, v in result["cases"].items()}
+    warning = busy_warning(busy)
+    result["busy_warning"] = warning
+    if warning:
+        print(warning)
+    return result
+
+
+# --- ppo benchmark --------------------------------------------------------------------------------
+
+PPO_TARGET_RATIO = 1.1        # MBB-PPO wall time per step <= 1.1 x plain SB3 PPO's
+
+
+def _timed_ppo(model):
+    """Wrap ``model.collect_rollouts`` and ``model.train`` (instance attributes, so SB3's ``learn``
+    calls the wrappers) to accumulate their wall seconds in the returned dict."""
+    acc = {"collect": 0.0, "train": 0.0}
+    collect, train = model.collect_rollouts, model.train
+
+    def timed_collect(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return collect(*args, **kwargs)
+        finally:
+            acc["collect"] += time.perf_counter() - t0
+
+    def timed_train(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return train(*args, **kwargs)
+        finally:
+            acc["train"] += time.perf_counter() - t0
+
+    model.collect_rollouts, model.train = timed_collect, timed_train
+    return acc
+
+
+@benchmark("ppo", "wall time per 1K env steps on the car: MBB-PPO (vi-fixed) vs plain SB3 PPO vs our baseline")
+def _bench_ppo(opts: Options) -> dict:
+    import stable_baselines3 as sb3
+    import torch
+    from stable_baselines3.common.monitor import Monitor
+
+    from mbb_suite import envs, task as task_lib
+    from mbb_suite.experiments import runner
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        task = task_lib.load("car")
+        env_id = envs.ENV_IDS["car"]
+        hyper = runner.hyperparameters("ppo", env_id)
+        n_steps = int(hyper["n_steps"])
+
+        def env():
+            e = Monitor(envs.make(task))
+            e.reset(seed=opts.seed)
+            e.action_space.seed(opts.seed)
+            return e
+
+        plain_kwargs = {k: v for k, v in hyper.items() if k not in ("n_envs", "n_timesteps", "policy", "policy_kwargs")}
+        models = {
+            "plain SB3 PPO": sb3.PPO(hyper["policy"], env(), policy_kwargs=runner._policy_kwargs(hyper["policy_kwargs"]),
+                                     seed=opts.seed, device="cpu", verbose=0, **plain_kwargs),
+            "MBB-PPO vi-fixed": runner.build_model(runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed),
+                                                   task, env()),
+            "ours baseline": runner.build_model(runner.RunConfig(task="car", variant="baseline", seed=opts.seed),
+                                                task, env()),
+        }
+        iters = opts.ppo_iters
+        accs = {name: _timed_ppo(m) for name, m in models.items()}
+        runs: dict[str, list[dict[str, float]]] = {name: [] for name in models}
+        for name, m in models.items():                      # warm-up: one iteration each
+            m.learn(total_timesteps=n_steps, reset_num_timesteps=True)
+        for _ in range(opts.repeats):                       # interleaved repeats of `iters` iterations
+            for name, m in models.items():
+                acc = accs[name]
+                acc["collect"] = acc["train"] = 0.0
+                t_before = m.num_timesteps
+                c0, t0 = time.process_time(), time.perf_counter()
+                m.learn(total_timesteps=iters * n_steps, reset_num_timesteps=False)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                k = (m.num_timesteps - t_before) / 1000.0
+                runs[name].append({"s_per_1k": wall / k, "collect_s_per_1k": acc["collect"] / k,
+                                   "train_s_per_1k": acc["train"] / k, "cpu_share": cpu / wall})
+        out: dict[str, Any] = {"n_steps": n_steps, "iterations_per_repeat": iters, "repeats": opts.repeats,
+                               "torch_threads": 1, "target_mbb_over_plain": PPO_TARGET_RATIO, "arms": {}}
+        for name, rs in runs.items():
+            best = min(rs, key=lambda r: r["s_per_1k"])
+            out["arms"][name] = {**best, "median_s_per_1k": statistics.median(r["s_per_1k"] for r in rs),
+                                 "all_s_per_1k": [r["s_per_1k"] for r in rs],
+                                 "cpu_share_best": best["cpu_share"],
+                                 "projected_300k_hours": best["s_per_1k"] * 300 / 3600}
+        plain = out["arms"]["plain SB3 PPO"]["s_per_1k"]
+        rows = []
+        for name, a in out["arms"].items():
+            a["over_plain"] = a["s_per_1k"] / plain
+            rows.append([name, f"{a['s_per_1k']:.3f}", f"{a['median_s_per_1k']:.3f}", f"{a['collect_s_per_1k']:.3f}",
+                         f"{a['train_s_per_1k']:.3f}", f"{a['over_plain']:.2f}", f"{a['cpu_share']:.0%}",
+                         f"{a['projected_300k_hours'] * 60:.1f} min"])
+        ratio = out["arms"]["MBB-PPO vi-fixed"]["over_plain"]
+        out["mbb_over_plain"], out["pass"] = ratio, ratio <= PPO_TARGET_RATIO
+        out["baseline_over_plain"] = out["arms"]["ours baseline"]["over_plain"]
+        print(f"PPO on {env_id}: seconds per 1K env steps, best of {opts.repeats} interleaved repeats x {iters} "
+              f"iterations x {n_steps} steps (after 1 warm-up iteration); torch 1 thread, torch {torch.__version__}, "
+              f"SB3 {sb3.__version__}")
+        print(_table(["arm", "s/1k best", "s/1k median", "collect", "train", "vs plain", "cpu", "300K steps"], rows))
+        print(f"MBB/plain = {ratio:.2f} {'PASS' if out['pass'] else 'MISS'} (target <= {PPO_TARGET_RATIO}); "
+              f"ours-baseline/plain = {out['baseline_over_plain']:.2f}. collect = collect_rollouts (env steps + "
+              "policy/value forward + GAE), train = PPO epochs; 300K steps = projected wall of a 300K-step car run "
+              "on one core from the best repeat (excludes mbb-suite train's evaluations and checkpoints)")
+        warning = busy_warning(out["arms"])
+        out["busy_warning"] = warning
+        if warning:
+            print(warning)
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
 # --- driver ---------------------------------------------------------------------------------------
 
 def _machine() -> dict[str, Any]:
@@ -387,6 +581,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=Options.seconds, help="seconds per timed repeat")
     parser.add_argument("--repeats", type=int, default=Options.repeats)
     parser.add_argument("--seed", type=int, default=Options.seed)
+    parser.add_argument("--vi-quick", action="store_true", help="vi: only the car default grid")
+    parser.add_argument("--vi-no-quadrotor", action="store_true", help="vi: skip the quadrotor 6-D solve")
+    parser.add_argument("--ppo-iters", type=int, default=Options.ppo_iters,
+                        help="ppo: PPO iterations (n_steps env steps each) per timed repeat")
     args = parser.parse_args(argv)
     if args.list:
         for name, entry in BENCHMARKS.items():
@@ -395,9 +593,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in args.only or [] if n not in BENCHMARKS]
     if unknown:
         parser.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(BENCHMARKS)}")
-    if args.seconds <= 0 or args.repeats < 1:
-        parser.error("--seconds must be > 0 and --repeats >= 1")
-    opts = Options(seconds=args.seconds, repeats=args.repeats, seed=args.seed)
+    if args.seconds <= 0 or args.repeats < 1 or args.ppo_iters < 1:
+        parser.error("--seconds must be > 0, --repeats >= 1 and --ppo-iters >= 1")
+    opts = Options(seconds=args.seconds, repeats=args.repeats, seed=args.seed, vi_quick=args.vi_quick,
+                   vi_no_quadrotor=args.vi_no_quadrotor, ppo_iters=args.ppo_iters)
     results, crashed = run(args.only, opts)
     if args.json:
         with open(args.json, "w") as f:

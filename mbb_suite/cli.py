@@ -100,12 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo)
 
-    from mbb_suite import vi
+    from mbb_suite import mpc, vi
     from mbb_suite.experiments import evaluate, runner, sweep
     from mbb_suite.value import fit
     from mbb_suite.viz import rerun as viz
 
     vi.add_vi_parser(sub)
+    mpc.add_mpc_parser(sub)
     fit.add_fit_parser(sub)
     runner.add_train_parser(sub)
     evaluate.add_eval_parser(sub)

@@ -2,13 +2,12 @@
 closed-loop MPCPolicy in the MuJoCo envs, and the ``mbb-suite mpc`` data command.
 
 The 20-episode closed-loop checks (car >= 90 %, quadrotor >= 80 %) take several minutes on a small
-machine; they run with ``MBB_SLOW=1`` (``MBB_SLOW=1 pytest tests/test_mpc.py``). By default a
+machine; they are marked ``slow`` and run with ``make test-slow`` (``pytest -m slow``). By default a
 5-episode version of each runs with the same thresholds.
 """
 
 import argparse
 import math
-import os
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ import pytest
 from mbb_suite import envs, models, mpc
 from mbb_suite import task as task_lib
 
-SLOW = pytest.mark.skipif(not os.environ.get("MBB_SLOW"), reason="20-episode closed loop: set MBB_SLOW=1")
+SLOW = pytest.mark.slow
 TOL = 1e-5
 
 
