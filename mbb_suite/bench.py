@@ -388,7 +388,7 @@ def _bench_vi(opts: Options) -> dict:
             cases.append(("quadrotor default", "quadrotor", None, 1))
     # warm-up: a tiny solve per robot compiles (or loads from numba's cache) every kernel it will use
     warm = {}
-    for task, size in (("car", (5, 5, 4)), ("quadrotor", (3, 3, 3, 3, 3, 3))):
+    for task, size in (("car", (5, 5, 4)), ("quadrotor", (5, 5, 5, 5, 5, 5))):
         if any(t == task for _, t, _, _ in cases):
             t0 = time.perf_counter()
             vi.solve(task, gamma, grid_size=size, progress=False, max_sweeps=2)
