@@ -6,6 +6,12 @@ A registry of named benchmarks. Each is a function ``fn(opts) -> dict`` register
 missed target prints ``MISS`` but never fails the process (the exit status is non-zero only when a
 benchmark itself crashes or an unknown name is asked for).
 
+Benchmarks: ``env`` (env steps/s), ``vi`` (value-iteration solve times; ``--vi-quick`` only the car
+default grid, ``--vi-no-quadrotor`` skips the 6-D solve) and ``ppo`` (seconds per 1K car env steps of
+MBB-PPO vs plain SB3 PPO vs our baseline arm, one torch thread; ``--ppo-iters`` iterations per repeat).
+``vi`` and ``ppo`` time whole solves / PPO iterations (interleaved repeats, best-of) instead of
+:func:`measure`'s step loops.
+
 Timing discipline (shared by every benchmark through :func:`measure`): ``time.perf_counter``, a
 warm-up that also calibrates the number of steps, then ``--repeats`` timed runs of about
 ``--seconds`` each, interleaved across the loops of one benchmark so that slow drifts of the machine

@@ -49,7 +49,7 @@ def test_tiny_sweep_builds_the_results_tree(tmp_path, backend, monkeypatch):
 
 def test_sweep_cells_cover_the_product(tmp_path):
     text = SWEEP.replace('algos = ["ppo"]', 'algos = ["ppo", "td3"]').replace("lams = [1.0]", "lams = [1.0, 0.95]")
-    text = text.replace('variants = ["baseline", "vi-fixed", "mpc-fixed"]', 'variants = ["baseline", "vi-update"]')
+    text = text.replace('variants = ["baseline", "vi-fixed"]', 'variants = ["baseline", "vi-update"]')
     cells = load_sweep(_write(tmp_path, text)).cells()
     names = sorted(c.cell for c in cells)
     assert names == ["ppo-baseline-lam0.95", "ppo-baseline-lam1", "ppo-vi-update-lam0.95", "ppo-vi-update-lam1",

@@ -1,32 +1,118 @@
-"""MPC data generation: solve problem (15) from sampled starts and save the trajectories.
+"""The MPC value dataset (paper_spec §5.2): solve problem (15) from sampled starts, label every state
+with its discounted sparse return, render the rays there, save one ``.npz``.
 
-``mbb-suite mpc --task car --n 20 --seed 0 --out runs/mpc_car.npz`` (see :func:`add_mpc_parser`).
-Structured for the later steps (value labels, rendered rays, a process pool): :func:`sample_starts`
--> :func:`solve_starts` (one solver, one start at a time; a pool would map it over chunks) ->
-:func:`save_dataset` (atomic ``.npz``).
+``mbb-suite mpc --task car --n 400 --seed 0 --gamma 0.998 --workers 2 --out baselines/mpc_car.npz``
+(:func:`add_mpc_parser`; Python: :func:`generate`). Pipeline, per start ``i`` (all starts are drawn
+up front from ``seed``, so the dataset does not depend on the worker count or the chunking):
+
+1. :func:`sample_starts` -- ``n`` starts uniform in the task's free space where the MPC can start
+   (see there), or ``region="start"``: the env's start box;
+2. cold solve of problem (15) (:class:`MPCSolver`, heuristic guess then the task's
+   ``guess_alternatives``); every failure is kept with IPOPT's status and every attempt's status;
+3. :func:`label_trajectory` -- D5 events along the planned states ``s_0..s_H``, truncation after the
+   first terminal state, ``V_j = r_j`` (terminal or last) else ``r_j + gamma V_{j+1}``;
+4. the rays of every kept state, rendered in the MuJoCo scene with the robot teleported there
+   (``env.reset(options={"state": s})``, no stepping; :func:`mbb_suite.value.render_observations`).
+   States the scene finds in contact are dropped from ``observations`` and *recorded*
+   (``dropped_trajectory`` / ``dropped_step``, ``metadata.counts.rays_dropped``).
+
+Starts go in fixed chunks of ``chunk_size`` by index to a spawn process pool (one cached solver per
+worker); each finished chunk is written atomically to ``<out>.parts/`` and a rerun skips finished
+chunks (resume after a kill). The final ``.npz`` is assembled atomically, then the parts are removed.
+
+Dataset (``.npz``, read by :func:`mbb_suite.value.fit.mpc_dataset`), per start (``N = n``):
+``starts (N, n_s)``, ``states (N, H+1, n_s)``, ``actions (N, H, 2)`` (physical units),
+``statuses (N,)`` (IPOPT return status), ``attempts (N,)`` (status of every cold start tried, ``|``
+separated), ``success (N,)``, ``included (N,)`` (its rows are in ``observations``), ``events (N,)``
+(event ending the truncated trajectory, ``none`` if it never ends), ``lengths (N,)`` (rows after
+truncation), ``solve_times``, ``iterations``, ``costs``, ``max_violation``; per row (``R``):
+``observations (R, obs_dim)`` float32 ``[state, rays]``, ``labels (R,)``, ``trajectory (R,)`` (start
+index), ``step (R,)`` (the state is ``states[trajectory, step]``); plus ``task``, ``task_hash``,
+``dt``, ``horizon``, ``seed`` and ``metadata`` (JSON: task, task_hash, gamma, dt, horizon, n, seed,
+solver settings, counts, version, source ``"mpc"``).
+
+By default (``feasible_only=True``) only successful solves contribute rows; ``--no-feasible-only``
+labels and includes the failed solves' trajectories too (the paper kept feasible and/or infeasible
+ones, paper_spec §5.2). Either way every start's status is in the file.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing
 import os
-import tempfile
+import shutil
 import time
+from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from mbb_suite import task as task_lib
-from mbb_suite.mpc.solver import MPCResult, MPCSolver
+from mbb_suite._io import atomic_path
+from mbb_suite.mpc.config import MPCConfig
+from mbb_suite.mpc.solver import MPCResult, MPCSolver, box_distance, obstacle_boxes
 
-__all__ = ["sample_starts", "solve_starts", "save_dataset", "add_mpc_parser", "run_mpc"]
+__all__ = ["sample_starts", "solve_starts", "state_events", "label_trajectory", "generate", "save_dataset",
+           "add_mpc_parser", "run_mpc", "GOAL_TOLERANCE"]
+
+GOAL_TOLERANCE = 1e-6   # slack of the goal test in labels: IPOPT leaves s_H on the boundary of Gamma_3 up to tol
+PART_FORMAT = "mbb-suite/mpc-parts/1"
 
 
-def sample_starts(task: "str | task_lib.Task", n: int, seed: int) -> np.ndarray:
-    """``(n, state_dim)`` starts drawn uniformly from the task's start region (``np.random.default_rng(seed)``)."""
+# --- starts ---------------------------------------------------------------------------------------
+def _sampling_box(task: task_lib.Task, config: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the free-space starts: the positions over the arena shrunk by the robot radius, the
+    other coordinates over the task's ``[vi.grid]`` box (its value-function domain; the angle over
+    [-pi, pi] if there is none), everything intersected with the MPC state bounds S~."""
+    radius = task.params["radius"]
+    grid = task.extra.get("vi", {}).get("grid", {})
+    if "low" in grid and "high" in grid:
+        low, high = np.array(grid["low"], dtype=float), np.array(grid["high"], dtype=float)
+    else:
+        low, high = np.array(task.start_low, dtype=float), np.array(task.start_high, dtype=float)
+        low[task.robot.angle_index], high[task.robot.angle_index] = -np.pi, np.pi
+    pos = list(task.robot.position_index)
+    low[pos], high[pos] = task.arena_low + radius, task.arena_high - radius
+    low, high = np.maximum(low, config.state_low), np.minimum(high, config.state_high)
+    if np.any(low > high):
+        raise ValueError(f"{task.path}: the start sampling box is empty (low {low.tolist()}, high {high.tolist()})")
+    return low, high
+
+
+def sample_starts(task: "str | task_lib.Task", n: int, seed: int, region: str = "free") -> np.ndarray:
+    """``(n, state_dim)`` starts from ``np.random.default_rng(seed)``.
+
+    ``region="free"`` (the dataset default): uniform over :func:`_sampling_box`, rejecting states that
+    are already terminal (D5 events: collision -- robot disc overlapping an obstacle or a wall --,
+    tilt, goal, trap) and states problem (15) cannot start from (closer than ``d_min`` to an MPC
+    obstacle box: the dual constraint holds at ``k = 0`` too). ``region="start"``: uniform over the
+    env's start box ``[start] low..high``.
+    """
     task = task_lib.load(task)
     rng = np.random.default_rng(seed)
-    return rng.uniform(task.start_low, task.start_high, size=(n, task.state_dim))
+    if region == "start":
+        return rng.uniform(task.start_low, task.start_high, size=(n, task.state_dim))
+    if region != "free":
+        raise ValueError(f"unknown start region {region!r}, expected 'free' or 'start'")
+    config = MPCConfig.from_task(task)
+    low, high = _sampling_box(task, config)
+    boxes = obstacle_boxes(task, config)
+    out, have, tries = np.empty((n, task.state_dim)), 0, 0
+    while have < n:
+        s = rng.uniform(low, high, size=(2 * (n - have) + 16, task.state_dim))
+        ok = state_events(task, s) == "none"
+        if len(boxes):
+            ok &= np.all(box_distance(task.position(s), boxes) >= config.d_min, axis=-1)
+        take = s[ok][: n - have]
+        out[have:have + len(take)] = take
+        have += len(take)
+        tries += len(s)
+        if tries > 1000 * n + 10_000 and have < n:
+            raise ValueError(f"{task.path}: almost no free start in the box {low.tolist()}..{high.tolist()}")
+    return out
 
 
 def solve_starts(task: "str | task_lib.Task", starts: np.ndarray, solver: MPCSolver | None = None,
@@ -42,50 +128,331 @@ def solve_starts(task: "str | task_lib.Task", starts: np.ndarray, solver: MPCSol
     return results
 
 
-def save_dataset(path: "str | Path", task: task_lib.Task, starts: np.ndarray, results: list[MPCResult],
-                 **extra) -> Path:
-    """Write the trajectories to ``path`` (``.npz``) atomically (temp file in the same folder + os.replace).
+# --- labels ---------------------------------------------------------------------------------------
+def state_events(task: "str | task_lib.Task", states: np.ndarray, goal_tol: float = GOAL_TOLERANCE) -> np.ndarray:
+    """D5 event of each state ``(..., state_dim)`` as a string array: the first of ``collision``
+    (geometric: the position lies in an obstacle grown by the robot radius or outside the arena shrunk
+    by it, ``Task.in_obstacle`` / ``Task.outside_arena``), ``tilt`` (``|angle| > limits.tilt_angle``),
+    ``goal`` (the task's goal set, up to ``goal_tol``), ``trap`` (the trap set), else ``none``."""
+    task = task_lib.load(task)
+    s = np.asarray(states, dtype=float)
+    p, angle = task.position(s), task.angle(s)
+    radius = task.params["radius"]
+    events = np.full(s.shape[:-1], "none", dtype=object)
 
-    Arrays: ``starts (N, n)``, ``states (N, H+1, n)``, ``actions (N, H, 2)`` (physical units),
-    ``statuses (N,)`` (IPOPT return status), ``success (N,)``, ``solve_times (N,)``, ``iterations (N,)``,
-    ``costs (N,)``, ``max_violation (N,)``; metadata ``task``, ``task_hash``, ``dt``, ``horizon``.
+    def region_contains(region, tol):
+        if region.is_disc:
+            inside = np.linalg.norm(p - region.center, axis=-1) <= region.radius + tol
+        else:
+            inside = np.all((p >= region.low - tol) & (p <= region.high + tol), axis=-1)
+        if region.angle_center is not None:
+            inside &= np.abs(task_lib.wrap_angle(angle - region.angle_center)) <= region.angle_tolerance + tol
+        return inside
+
+    # Assign in reverse priority so that the first event of D5 wins.
+    if task.trap is not None:
+        events[region_contains(task.trap, 0.0)] = "trap"
+    events[region_contains(task.goal, goal_tol)] = "goal"
+    if task.tilt_angle is not None:
+        events[np.abs(angle) > task.tilt_angle] = "tilt"
+    events[task.in_obstacle(p, margin=radius) | task.outside_arena(p, margin=radius)] = "collision"
+    return events.astype(str)
+
+
+def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: float,
+                     goal_tol: float = GOAL_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Discounted sparse return of each state of one trajectory ``(T, state_dim)`` (paper_spec §5.2).
+
+    ``r_j`` is the task's reward of the D5 event of ``s_j`` (:func:`state_events`; 0 for ``none``);
+    going backwards, ``V_j = r_j`` if ``j`` is the last row or ``s_j`` is terminal, else
+    ``r_j + gamma V_{j+1}``; the trajectory is truncated after its first terminal state (no
+    bootstrap at the horizon end). Returns ``(labels, events)`` of the kept rows ``0..t*``.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = dict(
-        starts=np.asarray(starts, dtype=float),
-        states=np.stack([r.states for r in results]) if results else np.zeros((0, 0, task.state_dim)),
-        actions=np.stack([r.actions for r in results]) if results else np.zeros((0, 0, 2)),
+    task = task_lib.load(task)
+    events = state_events(task, states, goal_tol)
+    terminal = np.flatnonzero(events != "none")
+    end = int(terminal[0]) + 1 if len(terminal) else len(events)
+    events = events[:end]
+    rewards = np.array([0.0 if e == "none" else task.rewards[e] for e in events])
+    labels = np.empty(end)
+    for j in range(end - 1, -1, -1):
+        if j == end - 1 or events[j] != "none":
+            labels[j] = rewards[j]
+        else:
+            labels[j] = rewards[j] + gamma * labels[j + 1]
+    return labels, events
+
+
+# --- one chunk of starts (runs in a worker process) -----------------------------------------------
+_WORKER: dict = {}
+
+
+def _init_worker(task_path: str, task_hash: str) -> None:
+    import mbb_suite  # noqa: F401  (MUJOCO_GL, env registration)
+
+    task = task_lib.load(task_path)
+    if task.hash != task_hash:
+        raise RuntimeError(f"{task_path} changed while the MPC dataset was being generated")
+    _WORKER.clear()
+    _WORKER["task"] = task
+
+
+def _solve_chunk(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
+    """Solve, label and render the starts ``index`` of the dataset; returns the part's arrays."""
+    from mbb_suite.mpc.policy import get_solver
+    from mbb_suite.value import render_observations
+
+    task = _WORKER["task"]
+    solver = get_solver(task)
+    results = [solver.solve(s0) for s0 in starts]
+    rows_traj, rows_step, rows_label, rows_state, events, lengths = [], [], [], [], [], []
+    for i, r in zip(index, results):
+        labels, ev = label_trajectory(task, r.states, gamma)
+        rows_traj.append(np.full(len(labels), i))
+        rows_step.append(np.arange(len(labels)))
+        rows_label.append(labels)
+        rows_state.append(r.states[:len(labels)])
+        events.append(ev[-1])
+        lengths.append(len(labels))
+    row_states = np.concatenate(rows_state)
+    obs_kept, kept = render_observations(task, row_states, progress=False)
+    rendered = np.zeros(len(row_states), dtype=bool)
+    rendered[kept] = True
+    obs = np.full((len(row_states), task.obs_dim), np.nan, dtype=np.float32)
+    obs[kept] = obs_kept
+    return dict(
+        index=np.asarray(index, dtype=int), starts=np.asarray(starts, dtype=float),
+        states=np.stack([r.states for r in results]), actions=np.stack([r.actions for r in results]),
         statuses=np.array([r.status for r in results], dtype=str),
+        attempts=np.array(["|".join(r.attempts) for r in results], dtype=str),
         success=np.array([r.success for r in results], dtype=bool),
         solve_times=np.array([r.solve_time for r in results], dtype=float),
         iterations=np.array([r.iterations for r in results], dtype=int),
         costs=np.array([r.cost for r in results], dtype=float),
         max_violation=np.array([r.max_violation for r in results], dtype=float),
-        task=np.array(task.name), task_hash=np.array(task.hash), dt=np.array(task.dt),
-        horizon=np.array(results[0].horizon if results else 0),
+        events=np.array(events, dtype=str), lengths=np.array(lengths, dtype=int),
+        row_trajectory=np.concatenate(rows_traj).astype(int), row_step=np.concatenate(rows_step).astype(int),
+        row_labels=np.concatenate(rows_label), row_observations=obs, row_rendered=rendered,
     )
-    arrays.update(extra)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+
+
+# --- driver ---------------------------------------------------------------------------------------
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _solver_settings(task: task_lib.Task) -> dict:
+    raw = {k: v for k, v in task.extra.get("mpc", {}).items() if k != "policy"}
+    return _jsonable(dict(raw, nlp="CasADi + IPOPT (MUMPS), cold start: heuristic guess then guess_alternatives",
+                          goal_tolerance_labels=GOAL_TOLERANCE))
+
+
+@contextmanager
+def _single_threaded_children():
+    """Workers each get one BLAS/OpenMP thread (the pool already uses every core)."""
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    old = {k: os.environ.get(k) for k in keys}
+    for k in keys:
+        os.environ.setdefault(k, "1")
     try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
+def save_dataset(path: "str | Path", arrays: dict, metadata: dict) -> Path:
+    """Write ``arrays`` plus the JSON ``metadata`` to ``path`` (``.npz``) atomically."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays, metadata=np.array(json.dumps(_jsonable(metadata), sort_keys=True)))
+    return Path(path)
+
+
+def _parts_dir(out: Path) -> Path:
+    return out.with_name(out.name + ".parts")
+
+
+def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = None, *, seed: int = 0,
+             starts: np.ndarray | None = None, gamma: float = 0.998, workers: int | None = None,
+             chunk_size: int = 10, feasible_only: bool = True, region: str = "free", progress: bool = True,
+             max_chunks: int | None = None) -> Path | None:
+    """Build the labelled MPC dataset at ``out`` (see the module docstring) and return its path.
+
+    ``starts`` overrides the sampled starts (``n`` is then their number). ``workers`` (default: all
+    cores) processes solve chunks of ``chunk_size`` starts; ``workers=1`` runs in this process.
+    Finished chunks live in ``<out>.parts/`` until the dataset is assembled; a rerun with the same
+    settings resumes from them (different settings raise ``ValueError``). ``max_chunks`` stops after
+    that many new chunks without assembling (returns ``None``): an interruption, for tests.
+    """
+    task = task_lib.load(task)
+    out = Path(out)
+    t0 = time.perf_counter()
+    if starts is None:
+        if n is None or n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        starts = sample_starts(task, n, seed, region)
+        start_source = region
+    else:
+        starts = np.asarray(starts, dtype=float).reshape(-1, task.state_dim)
+        start_source = "explicit"
+    n = len(starts)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    workers = int(workers or os.cpu_count() or 1)
+    config = MPCConfig.from_task(task)
+    settings = _solver_settings(task)
+    manifest = {"format": PART_FORMAT, "task": task.name, "task_path": str(task.path), "task_hash": task.hash,
+                "n": n, "seed": seed, "starts": start_source, "gamma": float(gamma), "chunk_size": chunk_size,
+                "solver": settings}
+    parts = _parts_dir(out)
+    parts.mkdir(parents=True, exist_ok=True)
+    manifest_path = parts / "manifest.json"
+    if manifest_path.is_file():
+        old = json.loads(manifest_path.read_text())
+        for key in manifest:
+            if old.get(key) != manifest[key]:
+                raise ValueError(f"{parts}: field '{key}': the unfinished run there has {old.get(key)!r}, this one "
+                                 f"{manifest[key]!r}; rerun with the same settings or delete {parts}")
+    else:
+        with atomic_path(manifest_path) as tmp:
+            tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+
+    chunks = [np.arange(i, min(i + chunk_size, n)) for i in range(0, n, chunk_size)]
+    part_path = [parts / f"chunk_{k:05d}.npz" for k in range(len(chunks))]
+
+    def finished(k):
+        if not part_path[k].is_file():
+            return False
+        with np.load(part_path[k]) as z:
+            if not np.array_equal(z["starts"], starts[chunks[k]]):
+                raise ValueError(f"{part_path[k]}: its starts differ from this run's; delete {parts}")
+        return True
+
+    pending = [k for k in range(len(chunks)) if not finished(k)]
+    done = n - sum(len(chunks[k]) for k in pending)
+    if max_chunks is not None:
+        pending = pending[:max_chunks]
+
+    def write_part(k, arrays):
+        with atomic_path(part_path[k]) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", disable=not progress, smoothing=0.1)
+    try:
+        if workers == 1 or len(pending) <= 1:
+            _init_worker(str(task.path), task.hash)
+            for k in pending:
+                write_part(k, _solve_chunk(chunks[k], starts[chunks[k]], gamma))
+                bar.update(len(chunks[k]))
+        else:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with _single_threaded_children():
+                pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)),
+                                           mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_init_worker, initargs=(str(task.path), task.hash))
+                try:
+                    futures = {pool.submit(_solve_chunk, chunks[k], starts[chunks[k]], gamma): k for k in pending}
+                    for fut in as_completed(futures):
+                        k = futures[fut]
+                        write_part(k, fut.result())
+                        bar.update(len(chunks[k]))
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+                pool.shutdown(wait=True)
+    finally:
+        bar.close()
+    if any(not p.is_file() for p in part_path):
+        return None
+
+    # --- assemble -------------------------------------------------------------------------------
+    loaded = []
+    for p in part_path:
+        with np.load(p) as z:
+            loaded.append({key: z[key] for key in z.files})
+    cat = {key: np.concatenate([d[key] for d in loaded]) for key in loaded[0]}
+    if not np.array_equal(cat["index"], np.arange(n)):
+        raise RuntimeError(f"{parts}: the chunks do not cover starts 0..{n - 1}")
+    included = cat["success"] | (not feasible_only)
+    row_in = included[cat["row_trajectory"]]
+    keep = row_in & cat["row_rendered"]
+    dropped = row_in & ~cat["row_rendered"]
+    horizon = int(cat["actions"].shape[1])
+    counts = {
+        "starts": n, "solved": int(cat["success"].sum()), "failed": int((~cat["success"]).sum()),
+        "failed_by_status": dict(Counter(cat["statuses"][~cat["success"]].tolist())),
+        "statuses": dict(Counter(cat["statuses"].tolist())),
+        "trajectories_included": int(included.sum()), "rows": int(keep.sum()),
+        "rows_labelled": int(row_in.sum()), "rays_dropped": int(dropped.sum()),
+        "rays_dropped_all_trajectories": int((~cat["row_rendered"]).sum()),
+        "events_included": dict(Counter(cat["events"][included].tolist())),
+        "events_all": dict(Counter(cat["events"].tolist())),
+    }
+    import mbb_suite
+
+    metadata = {
+        "source": "mpc", "task": task.name, "task_hash": task.hash, "gamma": float(gamma), "dt": task.dt,
+        "horizon": horizon, "n": n, "seed": seed, "starts": start_source,
+        "start_box": _jsonable(_sampling_box(task, config)) if start_source == "free" else None,
+        "feasible_only": bool(feasible_only), "solver": settings, "counts": counts,
+        "labels": "discounted sparse return along the plan, D5 events (collision > tilt > goal > trap), "
+                  "absorbing, truncated after the first terminal state, gamma per step (T_s = dt)",
+        "collision_test": "position in an obstacle grown by robot radius or outside the arena shrunk by it",
+        "chunk_size": chunk_size, "workers": workers, "seconds": round(time.perf_counter() - t0, 1),
+        "version": mbb_suite.__version__,
+    }
+    arrays = dict(
+        starts=cat["starts"], states=cat["states"], actions=cat["actions"], statuses=cat["statuses"],
+        attempts=cat["attempts"], success=cat["success"], included=included, events=cat["events"],
+        lengths=cat["lengths"], solve_times=cat["solve_times"], iterations=cat["iterations"], costs=cat["costs"],
+        max_violation=cat["max_violation"],
+        observations=cat["row_observations"][keep], labels=cat["row_labels"][keep],
+        trajectory=cat["row_trajectory"][keep], step=cat["row_step"][keep],
+        dropped_trajectory=cat["row_trajectory"][dropped], dropped_step=cat["row_step"][dropped],
+        task=np.array(task.name), task_hash=np.array(task.hash), dt=np.array(task.dt),
+        horizon=np.array(horizon), seed=np.array(seed), gamma=np.array(float(gamma)),
+    )
+    save_dataset(out, arrays, metadata)
+    shutil.rmtree(parts, ignore_errors=True)
+    return out
+
+
+# --- CLI ------------------------------------------------------------------------------------------
 def add_mpc_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``mbb-suite mpc`` on an argparse subparsers object."""
-    p = subparsers.add_parser("mpc", help="solve the appendix MPC problem (15) from sampled starts, save an .npz")
+    p = subparsers.add_parser(
+        "mpc", help="MPC value dataset: solve problem (15) from sampled free starts, label the states with "
+                    "their discounted return, render the rays, save an .npz (resumable)")
     p.add_argument("--task", default="car", help="task name (car, quadrotor, trap_goal) or path to a .toml")
-    p.add_argument("--n", type=int, default=10, help="number of sampled starts")
+    p.add_argument("--n", type=int, default=400, help="number of starts (paper: 400 car, 800 quadrotor)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--gamma", type=float, default=0.998, help="label discount per env step (D6: the RL gamma)")
+    p.add_argument("--workers", type=int, default=None, help="solver processes (default: all cores)")
+    p.add_argument("--chunk-size", type=int, default=10, help="starts per resumable chunk")
+    p.add_argument("--feasible-only", action=argparse.BooleanOptionalAction, default=True,
+                   help="rows from successful solves only (default); --no-feasible-only adds the failed ones")
+    p.add_argument("--region", choices=["free", "start"], default="free",
+                   help="starts uniform over the free space (default) or the env's start box")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", default=None, help="output .npz (default baselines/mpc_<task>.npz)")
     p.set_defaults(func=run_mpc)
     return p
 
@@ -94,16 +461,21 @@ def run_mpc(args) -> int:
     task = task_lib.load(args.task)
     if args.n < 1:
         raise SystemExit(f"--n must be >= 1, got {args.n}")
+    out = args.out
+    if out is None:
+        from mbb_suite.paths import data_dir
+
+        out = data_dir("baselines") / f"mpc_{task.name}.npz"
     t0 = time.perf_counter()
-    solver = MPCSolver(task)
-    starts = sample_starts(task, args.n, args.seed)
-
-    def progress(i, r):
-        print(f"[{i + 1}/{args.n}] {r.status} iters {r.iterations} {r.solve_time * 1e3:.0f} ms", flush=True)
-
-    results = solve_starts(task, starts, solver, progress)
-    out = save_dataset(args.out, task, starts, results, seed=np.array(args.seed))
-    ok = sum(r.success for r in results)
-    print(f"{ok}/{len(results)} solved, median {np.median([r.solve_time for r in results]) * 1e3:.0f} ms; "
-          f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    path = generate(task, out, args.n, seed=args.seed, gamma=getattr(args, "gamma", 0.998),
+                    workers=getattr(args, "workers", None), chunk_size=getattr(args, "chunk_size", 10),
+                    feasible_only=getattr(args, "feasible_only", True), region=getattr(args, "region", "free"),
+                    progress=not getattr(args, "no_progress", False))
+    with np.load(path, allow_pickle=False) as data:
+        c = json.loads(str(data["metadata"]))["counts"]
+        times = data["solve_times"]
+    failed = ", ".join(f"{k} {v}" for k, v in sorted(c["failed_by_status"].items())) or "none"
+    print(f"{c['solved']}/{c['starts']} solved (failed: {failed}); median solve {np.median(times) * 1e3:.0f} ms; "
+          f"{c['rows']} rows from {c['trajectories_included']} trajectories, {c['rays_dropped']} dropped in contact; "
+          f"events {c['events_included']}; wrote {path} ({time.perf_counter() - t0:.1f} s)")
     return 0
