@@ -269,3 +269,34 @@ def test_rays_out_of_range_have_no_hit_point(tmp_path):
     assert counts == list((run["distances"] < task.max_range).sum(axis=1))
     assert min(counts) < len(task.ray_angles)
     check_episode(task, temporal, run, offset=0, episode=0)
+
+
+class _Planner:
+    """A planning policy: drives straight and exposes a (shrinking) plan, like the MPC expert."""
+
+    def __init__(self):
+        self.predicted_states, self.calls = None, 0
+
+    def reset(self):
+        self.calls = 0
+
+    def __call__(self, obs):
+        k = max(2, 6 - self.calls)            # plans shrink, so the recorder must pad them
+        x, y, theta = obs[:3]
+        self.predicted_states = np.array([[x + 0.1 * i, y + 0.05 * i, theta] for i in range(k)])
+        self.calls += 1
+        return np.array([0.5, 0.0], dtype=np.float32)
+
+
+def test_planning_policy_plans_are_drawn(tmp_path):
+    planner = _Planner()
+    out = tmp_path / "plan.rrd"
+    summary = viz.record_episodes("car", planner, episodes=1, out=out, seed=0)
+    _, temporal = read_rrd(out)
+    rows = temporal["/mpc/predicted"]
+    assert [s for s, _ in rows] == list(range(summary["steps"][0]))
+    first = np.asarray(rows[0][1]["LineStrips3D:strips"][0])
+    assert first.shape == (6, 3)
+    last = np.asarray(rows[-1][1]["LineStrips3D:strips"][0])
+    np.testing.assert_allclose(last[1], last[-1], atol=1e-6)        # padded with its last point
+    np.testing.assert_allclose(last[1, :2] - last[0, :2], [0.1, 0.05], atol=1e-4)
