@@ -59,3 +59,24 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
         writer.writerow(["cell", "timesteps", "mean", "std", "seeds"])
         writer.writerows(table)
     return out
+
+
+def add_curves_parser(subparsers) -> None:
+    p = subparsers.add_parser("curves", help="plot learning curves (mean +- std over seeds) of result cells")
+    p.add_argument("cells", nargs="+", help="cell folders, e.g. results/car/ppo-vi-fixed-lam1 (label=folder to rename)")
+    p.add_argument("--column", default="mean_return", help="progress.csv column (mean_return, success_rate, ...)")
+    p.add_argument("--title", default="")
+    p.add_argument("--out", required=True, help="PNG path; the numbers go beside it as .csv")
+    p.set_defaults(func=_run_curves)
+
+
+def _run_curves(args) -> int:
+    cells = {}
+    for spec in args.cells:
+        label, _, folder = spec.rpartition("=")
+        cells[label or Path(folder).name] = folder
+    ylabel = {"mean_return": "average return (last 100 episodes)",
+              "success_rate": "success rate (last 100 episodes)"}.get(args.column, args.column)
+    out = plot_cells(cells, args.out, args.column, args.title, ylabel)
+    print(f"wrote {out} and {out.with_suffix('.csv')}")
+    return 0
