@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbb_suite import task as task_lib
-from mbb_suite.task import TaskError, _Reader
+from mbb_suite.task import _Reader
 
 __all__ = ["MPCConfig", "PolicyConfig"]
 
@@ -75,12 +75,7 @@ class MPCConfig:
     @classmethod
     def from_task(cls, task: "str | task_lib.Task") -> "MPCConfig":
         task = task_lib.load(task)
-        if "mpc" not in task.extra:
-            raise TaskError(f"{task.path}: field 'mpc': is required for the MPC but missing")
-        raw = task.extra["mpc"]
-        if not isinstance(raw, dict):
-            raise TaskError(f"{task.path}: field 'mpc': expected a table, got {raw!r}")
-        r = _Reader(task.path, raw, "mpc.")
+        r = task_lib.solver_table(task, "mpc", "MPC settings")
         horizon = r.integer("horizon", positive=True)
         growth = r.number("growth", positive=True)
         q = r.vector("position_weight", 2)

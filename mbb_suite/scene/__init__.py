@@ -19,7 +19,7 @@ import numpy as np
 from mbb_suite import task as task_lib
 from mbb_suite.paths import ASSETS
 
-__all__ = ["build_spec", "build_model", "to_xml", "RAY_GROUPS"]
+__all__ = ["build_spec", "build_model", "to_xml", "wall_boxes", "RAY_GROUPS"]
 
 HAZARD_CONAFFINITY = 2
 RAY_GROUPS = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)   # rays see geom group 0 only
@@ -49,11 +49,10 @@ def _off_plane(task: task_lib.Task) -> tuple[float, float]:
     return (0.0, task.height) if task.robot.plane == "xy" else (-0.5 * task.height, 0.5 * task.height)
 
 
-def _add_arena(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
-    world = spec.worldbody
+def wall_boxes(task: task_lib.Task) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
+    """The four walls as plane boxes ``name -> (low, high)`` hugging the arena on its sides; for the
+    quadrotor (x-z plane) the lower and upper ones are the ground and the ceiling."""
     lo, hi, t = task.arena_low, task.arena_high, task.wall_thickness
-    third = _off_plane(task)
-    # Walls hug the arena on its four sides; for the quadrotor the v-walls are ground and ceiling.
     walls = {
         "wall_u_low": ((lo[0] - t, lo[1] - t), (lo[0], hi[1] + t)),
         "wall_u_high": ((hi[0], lo[1] - t), (hi[0] + t, hi[1] + t)),
@@ -62,7 +61,14 @@ def _add_arena(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
     }
     if task.robot.plane == "xz":
         walls = dict(zip(("wall_left", "wall_right", "ground", "ceiling"), walls.values()))
-    for name, (low2, high2) in walls.items():
+    return walls
+
+
+def _add_arena(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
+    world = spec.worldbody
+    lo, hi, t = task.arena_low, task.arena_high, task.wall_thickness
+    third = _off_plane(task)
+    for name, (low2, high2) in wall_boxes(task).items():
         center, half = _box_3d(task, low2, high2, third)
         _add_box(world, name, center, half, "wall", hazard=True, group=0)
     for box in task.obstacles:

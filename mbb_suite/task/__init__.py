@@ -254,6 +254,16 @@ class _Reader:
             raise self.error(key, f"unknown key (value {self.table[key]!r})")
 
 
+def solver_table(task: "Task", key: str, purpose: str) -> _Reader:
+    """A reader over the task's ``[key]`` solver table (``vi``, ``mpc``) for its owning stage."""
+    if key not in task.extra:
+        raise TaskError(f"{task.path}: field '{key}': the task has no [{key}] table ({purpose})")
+    raw = task.extra[key]
+    if not isinstance(raw, dict):
+        raise TaskError(f"{task.path}: field '{key}': expected a table, got {raw!r}")
+    return _Reader(task.path, raw, f"{key}.")
+
+
 def _frozen(values) -> np.ndarray:
     array = np.array(values, dtype=float)
     array.flags.writeable = False

@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from mbb_suite import models
 from mbb_suite import task as task_lib
-from mbb_suite.task import TaskError, _Reader
+from mbb_suite.task import _Reader
 
 from mbb_suite.vi import _kernels
 
@@ -202,12 +202,7 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
     and the field, e.g. ``tasks/car.toml: field 'vi.grid.size': ...``.
     """
     task = task_lib.load(task)
-    if "vi" not in task.extra:
-        raise TaskError(f"{task.path}: field 'vi': the task has no [vi] table (value iteration settings)")
-    raw = task.extra["vi"]
-    if not isinstance(raw, dict):
-        raise TaskError(f"{task.path}: field 'vi': expected a table, got {raw!r}")
-    top = _Reader(task.path, raw, "vi.")
+    top = task_lib.solver_table(task, "vi", "value iteration settings")
     dim = task.state_dim
 
     g = top.sub("grid")

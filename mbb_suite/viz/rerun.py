@@ -60,7 +60,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from mbb_suite import envs
+from mbb_suite import envs, scene
 from mbb_suite import task as task_lib
 from mbb_suite.envs.base import EVENTS, MBBEnv
 from mbb_suite.experiments.policies import make_policy
@@ -189,19 +189,6 @@ def _box_3d(task: task_lib.Task, low2, high2, third: tuple[float, float]) -> tup
     return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
 
-def _walls(task: task_lib.Task) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
-    lo, hi, t = task.arena_low, task.arena_high, task.wall_thickness
-    walls = {
-        "wall_u_low": ((lo[0] - t, lo[1] - t), (lo[0], hi[1] + t)),
-        "wall_u_high": ((hi[0], lo[1] - t), (hi[0] + t, hi[1] + t)),
-        "wall_v_low": ((lo[0] - t, lo[1] - t), (hi[0] + t, lo[1])),
-        "wall_v_high": ((lo[0] - t, hi[1]), (hi[0] + t, hi[1] + t)),
-    }
-    if task.robot.plane == "xz":
-        walls = dict(zip(("wall_left", "wall_right", "ground", "ceiling"), walls.values()))
-    return walls
-
-
 def _angle_direction(task: task_lib.Task, angle: float) -> np.ndarray:
     """World direction of a heading (car: in the x-y plane) or of body +z at a pitch (quadrotor)."""
     if task.robot.plane == "xy":
@@ -252,7 +239,7 @@ def _log_region(rec: rr.RecordingStream, task: task_lib.Task, path: str, region:
 
 def _log_arena(rec: rr.RecordingStream, task: task_lib.Task) -> None:
     third = _off_plane(task)
-    walls = _walls(task)
+    walls = scene.wall_boxes(task)
     boxes = [_box_3d(task, low, high, third) for low, high in walls.values()]
     rec.log("arena/walls", rr.Boxes3D(centers=[c for c, _ in boxes], half_sizes=[h for _, h in boxes],
                                       labels=list(walls), colors=[_WALL], fill_mode="solid"), static=True)
