@@ -58,17 +58,20 @@ def _cmd_scene(args) -> int:
     return 0
 
 
+DEMO_POLICIES = {"car": "vi-greedy", "quadrotor": "random", "trap_goal": "random"}
+
+
 def _cmd_demo(args) -> int:
-    """Build every scene, run one seeded random episode per task, write a PNG and a Rerun recording."""
-    from mbb_suite import envs
+    """Build every scene, run one seeded episode per task (the car with the greedy policy on its
+    shipped VI solution, the quadrotors with random thrusts), write a PNG and a Rerun recording."""
     from mbb_suite.viz import rerun as viz
 
     out = Path(args.out)
-    for name in envs.ENV_IDS:
+    for name, policy in DEMO_POLICIES.items():
         png = render_task(name, out / f"{name}.png")
         rrd = out / f"{name}.rrd"
-        summary = viz.record_episodes(name, "random", episodes=1, out=rrd, seed=args.seed)
-        print(f"{name:10s} episode: {summary['steps'][0]} steps, event {summary['events'][0]!r}, "
+        summary = viz.record_episodes(name, policy, episodes=1, out=rrd, seed=args.seed)
+        print(f"{name:10s} {policy} episode: {summary['steps'][0]} steps, event {summary['events'][0]!r}, "
               f"return {summary['returns'][0]:+.0f}")
         print(f"{'':10s} picture  {png}")
         print(f"{'':10s} replay   {rrd}   (open: rerun {rrd})")
