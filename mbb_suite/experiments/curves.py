@@ -36,6 +36,8 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from mbb_suite.experiments.figures import save_figure
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
@@ -51,9 +53,7 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    save_figure(fig, out)
     with out.with_suffix(".csv").open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["cell", "timesteps", "mean", "std", "seeds"])

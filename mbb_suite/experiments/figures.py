@@ -9,6 +9,18 @@ import numpy as np
 from mbb_suite import task as task_lib
 
 
+def save_figure(fig, out: "str | Path") -> Path:
+    """Write a matplotlib figure to ``out`` (folders created) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def _arena_axes(ax, task: task_lib.Task):
     import matplotlib.patches as patches
 
@@ -51,12 +63,7 @@ def vi_heatmap(vi_path: "str | Path", task, out: "str | Path", angle: float, res
                  f"γ = {result.gamma}")
     ax.set_xlabel(names[task.robot.position_index[0]])
     ax.set_ylabel(names[task.robot.position_index[1]])
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def trajectories_plot(task, paths: list[np.ndarray], out: "str | Path", title: str = "",
@@ -76,9 +83,4 @@ def trajectories_plot(task, paths: list[np.ndarray], out: "str | Path", title: s
         ax.plot(p[:, 0], p[:, 1], color=c, lw=1.2, alpha=0.8)
         ax.plot(*p[0], "o", color=c, ms=3)
     ax.set_title(title)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

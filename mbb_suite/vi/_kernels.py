@@ -21,6 +21,23 @@ _OPTS = dict(cache=True, nogil=True, fastmath=False)
 
 
 @numba.njit(inline="always", **_OPTS)
+def _axis(x, n, periodic):
+    """Lower node, upper node and fraction of coordinate ``x`` on an axis of ``n`` nodes."""
+    i = int(x)
+    if periodic:
+        if i > n - 1:
+            i = n - 1
+        j = i + 1
+        if j == n:
+            j = 0
+    else:
+        if i > n - 2:
+            i = n - 2
+        j = i + 1
+    return i, j, x - i
+
+
+@numba.njit(inline="always", **_OPTS)
 def _interp_one(values, shape, strides, periodic, c, idx, w):
     """Multilinear interpolation at one point; ``idx``/``w`` are scratch buffers of 2**D entries."""
     dim = shape.shape[0]
@@ -28,20 +45,7 @@ def _interp_one(values, shape, strides, periodic, c, idx, w):
     w[0] = 1.0
     m = 1
     for d in range(dim):
-        n = shape[d]
-        x = np.float64(c[d])
-        i = int(x)                      # coordinates are >= 0 (see the module docstring)
-        if periodic[d]:
-            if i > n - 1:
-                i = n - 1
-            j = i + 1
-            if j == n:
-                j = 0
-        else:
-            if i > n - 2:
-                i = n - 2
-            j = i + 1
-        f = x - i
+        i, j, f = _axis(np.float64(c[d]), shape[d], periodic[d])   # coordinates are >= 0 (module docstring)
         lo = i * strides[d]
         hi = j * strides[d]
         g = 1.0 - f
@@ -57,21 +61,6 @@ def _interp_one(values, shape, strides, periodic, c, idx, w):
     return total
 
 
-@numba.njit(inline="always", **_OPTS)
-def _axis(x, n, periodic):
-    """Lower node, upper node and fraction of coordinate ``x`` on an axis of ``n`` nodes."""
-    i = int(x)
-    if periodic:
-        if i > n - 1:
-            i = n - 1
-        j = i + 1
-        if j == n:
-            j = 0
-    else:
-        if i > n - 2:
-            i = n - 2
-        j = i + 1
-    return i, j, x - i
 
 
 @numba.njit(inline="always", **_OPTS)
