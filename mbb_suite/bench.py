@@ -442,23 +442,18 @@ def _timed_ppo(model):
     """Wrap ``model.collect_rollouts`` and ``model.train`` (instance attributes, so SB3's ``learn``
     calls the wrappers) to accumulate their wall seconds in the returned dict."""
     acc = {"collect": 0.0, "train": 0.0}
-    collect, train = model.collect_rollouts, model.train
 
-    def timed_collect(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return collect(*args, **kwargs)
-        finally:
-            acc["collect"] += time.perf_counter() - t0
+    def timed(fn, key):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[key] += time.perf_counter() - t0
+        return wrapper
 
-    def timed_train(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return train(*args, **kwargs)
-        finally:
-            acc["train"] += time.perf_counter() - t0
-
-    model.collect_rollouts, model.train = timed_collect, timed_train
+    model.collect_rollouts = timed(model.collect_rollouts, "collect")
+    model.train = timed(model.train, "train")
     return acc
 
 

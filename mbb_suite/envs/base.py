@@ -178,13 +178,16 @@ class MBBEnv(gym.Env):
     def ray_distances(self, state: np.ndarray | None = None) -> np.ndarray:
         """Noise-free ranges of the rays from the current pose (one ``mj_multiRay`` call);
         ``state`` may be passed when the caller has just read it."""
-        self._ray_directions(self.get_state() if state is None else state, self._ray_vec)
+        return self._cast_rays(self.get_state() if state is None else state).copy()
+
+    def _cast_rays(self, state: np.ndarray) -> np.ndarray:
+        """Ranges into the env's own buffer (overwritten by the next cast; callers copy)."""
+        self._ray_directions(state, self._ray_vec)
         mujoco.mj_multiRay(self.model, self.data, self.data.site_xpos[self._lidar_site], self._ray_vec,
                            scene.RAY_GROUPS, 1, -1, self._ray_geom, self._ray_dist, None, self._n_rays,
                            self.task.max_range)
-        dist = self._ray_dist.copy()
-        dist[self._ray_geom < 0] = self.task.max_range   # nothing within range
-        return dist
+        self._ray_dist[self._ray_geom < 0] = self.task.max_range   # nothing within range
+        return self._ray_dist
 
     def ray_directions(self, state: np.ndarray | None = None) -> np.ndarray:
         """Unit directions ``(n_rays, 3)`` of the rays at ``state`` (default: the current state)."""
@@ -198,7 +201,7 @@ class MBBEnv(gym.Env):
 
     def _observation(self, state: np.ndarray) -> np.ndarray:
         """A fresh float32 array ``[state, rays]`` (never a view of internal buffers)."""
-        rays = self.ray_distances(state)
+        rays = self._cast_rays(state)             # concatenate below copies it
         if self.task.noise_std > 0:
             # Noisy ranges stay physical: clipped to [0, max_range].
             rays = np.clip(rays + self.np_random.normal(0.0, self.task.noise_std, rays.shape), 0.0, self.task.max_range)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -24,7 +23,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mbb_suite.experiments.runner import RunConfig
-from mbb_suite.task import TaskError, _Reader
+from mbb_suite.task import _Reader, read_toml
 
 
 @dataclass(frozen=True)
@@ -62,13 +61,7 @@ class Sweep:
 def load_sweep(path: "str | Path") -> Sweep:
     """Read and validate a sweep file; problems raise ``TaskError`` naming the file and field."""
     path = Path(path)
-    if not path.is_file():
-        raise TaskError(f"{path}: sweep file not found")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise TaskError(f"{path}: not valid TOML: {exc}") from exc
-    r = _Reader(path, raw, "")
+    r = _Reader(path, read_toml(path, "sweep"), "")
 
     def strings(key, allowed=None):
         value = r._raw(key)

@@ -305,13 +305,17 @@ def load(task: "str | Path | Task") -> Task:
         if str(task) not in available():
             raise TaskError(f"unknown task {str(task)!r}: expected one of {available()} or a path to a .toml file")
         path = TASKS / f"{task}.toml"
+    return _parse(path, read_toml(path, "task"))
+
+
+def read_toml(path: Path, kind: str) -> dict:
+    """Parse a TOML file; a missing file or bad syntax raises :class:`TaskError` naming the file."""
     if not path.is_file():
-        raise TaskError(f"{path}: task file not found")
+        raise TaskError(f"{path}: {kind} file not found")
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise TaskError(f"{path}: not valid TOML: {exc}") from exc
-    return _parse(path, raw)
 
 
 def _parse(path: Path, raw: dict) -> Task:
