@@ -4,7 +4,14 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow demo bench clean
+.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1
+
+# Paper targets: `make fig2` runs the paper's budget (300K steps x 5 seeds) into results/;
+# QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
+# WORKERS= override the budget and the parallel cells; RESULTS= the results root.
+RESULTS ?= $(if $(QUICK),results/quick,results)
+FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
+	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS))
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +29,11 @@ test-slow: setup
 
 demo: setup
 	$(VENV)/bin/mbb-suite demo --out runs/demo
+
+fig2 fig3 fig4 fig5 fig6 fig7 table1: setup
+	$(VENV)/bin/mbb-suite figure $@ $(FIGURE_ARGS)
+
+figures: fig2 table1 fig3 fig4 fig5 fig6 fig7
 
 bench: setup
 	$(PY) -m mbb_suite.bench

@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite import mpc, vi
-    from mbb_suite.experiments import curves, evaluate, runner, sweep
+    from mbb_suite.experiments import curves, evaluate, paper, runner, sweep
     from mbb_suite.value import fit
     from mbb_suite.viz import rerun as viz
 
@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_eval_parser(sub)
     sweep.add_sweep_parser(sub)
     curves.add_curves_parser(sub)
+    paper.add_figure_parser(sub)
     viz.add_replay_parser(sub)
     return parser
 

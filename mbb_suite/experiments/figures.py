@@ -9,6 +9,9 @@ import numpy as np
 from mbb_suite import task as task_lib
 
 
+EVENT_COLOURS = {"goal": "#1f77b4", "collision": "#d62728", "timeout": "#7f7f7f", "tilt": "#ff7f0e", "trap": "#e377c2"}
+
+
 def save_figure(fig, out: "str | Path") -> Path:
     """Write a matplotlib figure to ``out`` (folders created) and close it."""
     import matplotlib.pyplot as plt
@@ -21,7 +24,7 @@ def save_figure(fig, out: "str | Path") -> Path:
     return out
 
 
-def _arena_axes(ax, task: task_lib.Task):
+def arena_axes(ax, task: task_lib.Task):
     import matplotlib.patches as patches
 
     for box in task.obstacles:
@@ -56,7 +59,7 @@ def vi_heatmap(vi_path: "str | Path", task, out: "str | Path", angle: float, res
     values = result.value(states).reshape(uu.shape)
     fig, ax = plt.subplots(figsize=(5.2, 4.6), dpi=110)
     mesh = ax.pcolormesh(uu, vv, values, cmap="viridis", shading="auto")
-    _arena_axes(ax, task)
+    arena_axes(ax, task)
     fig.colorbar(mesh, ax=ax, label="V^M (env reward units)")
     names = task.robot.state_names
     ax.set_title(f"{task.name}: VI value at {names[task.robot.angle_index]} = {np.rad2deg(angle):.0f}°, "
@@ -76,8 +79,8 @@ def trajectories_plot(task, paths: list[np.ndarray], out: "str | Path", title: s
 
     task = task_lib.load(task)
     fig, ax = plt.subplots(figsize=(4.8, 4.6), dpi=110)
-    _arena_axes(ax, task)
-    colours = {"goal": "#1f77b4", "collision": "#d62728", "timeout": "#7f7f7f", "tilt": "#ff7f0e", "trap": "#e377c2"}
+    arena_axes(ax, task)
+    colours = EVENT_COLOURS
     for i, p in enumerate(paths):
         c = colours.get(outcomes[i], "#1f77b4") if outcomes else "#1f77b4"
         ax.plot(p[:, 0], p[:, 1], color=c, lw=1.2, alpha=0.8)

@@ -38,8 +38,8 @@ from mbb_suite._io import atomic_path, write_text
 from mbb_suite.paths import data_dir
 from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures
 
-PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "vm_updated", "eval_return",
-                   "eval_success", "wall_time"]
+PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap_rate", "collision_rate",
+                   "vm_updated", "eval_return", "eval_success", "wall_time"]
 
 
 @dataclass
@@ -55,6 +55,10 @@ class RunConfig:
     eval_every: int = 10240
     eval_episodes: int = 5
     checkpoint_every: int = 10240
+    snapshot_iterations: tuple[int, ...] = ()   # PPO: also save the policy after these iterations
+    replay_every: int = 0                # Rerun: record evaluation episodes every N iterations (0: never)
+    replay_episodes: int = 2
+    gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
 
     @property
@@ -84,9 +88,11 @@ def _policy_kwargs(text: str) -> dict:
     return eval(text, {"__builtins__": {}}, {"dict": dict, "nn": torch.nn})  # rl-zoo's string convention
 
 
-def default_vm_path(task: task_lib.Task, variant: str) -> Path:
+def default_vm_path(task: task_lib.Task, variant: str, gamma: float = 0.998) -> Path:
+    """``baselines/vm_<vi|mpc>_<task>.pt`` (PPO's gamma 0.998), else ``..._gamma<g>.pt`` (TD3: 0.99)."""
     source = variant.split("-")[0]
-    return data_dir("baselines") / f"vm_{source}_{task.name}.pt"
+    suffix = "" if math.isclose(gamma, 0.998) else f"_gamma{gamma:g}"
+    return data_dir("baselines") / f"vm_{source}_{task.name}{suffix}.pt"
 
 
 def _sha256(path: Path) -> str:
@@ -99,7 +105,7 @@ def _env_id(task: task_lib.Task) -> str:
 
 
 def _make_env(task: task_lib.Task, seed: int) -> gym.Env:
-    env = Monitor(envs.make(task))
+    env = Monitor(envs.make(task), info_keywords=("event",))
     env.reset(seed=seed)
     env.action_space.seed(seed)
     return env
@@ -155,9 +161,14 @@ class _Progress(BaseCallback):
 
     def _write_row(self, t: int) -> None:
         infos = list(self.model.ep_info_buffer)
+
+        def rate(event):
+            return np.mean([e.get("event") == event for e in infos]) if infos else math.nan
+
         row = {"timesteps": t, "episodes": self.episodes,
                "mean_return": np.mean([e["r"] for e in infos]) if infos else math.nan,
                "success_rate": np.mean(self.model.ep_success_buffer) if self.model.ep_success_buffer else math.nan,
+               "trap_rate": rate("trap"), "collision_rate": rate("collision"),
                "vm_updated": int(getattr(self.model, "vm_updates", [0])[-1]) if getattr(self.model, "vm_updates", None)
                else "", "eval_return": "", "eval_success": "", "wall_time": round(time.time() - self.start, 2)}
         if t >= self.next_eval:
@@ -175,6 +186,21 @@ class _Progress(BaseCallback):
 
     def checkpoint(self) -> None:
         save_model(self.model, self.dir / "checkpoint.zip")
+
+    def _on_rollout_start(self) -> None:
+        if self.cfg.algo != "ppo":
+            return
+        iteration = self.model.num_timesteps // self.model.n_steps   # updates done so far
+        if iteration in self.cfg.snapshot_iterations:
+            path = self.dir / "snapshots" / f"iter{iteration:03d}.zip"
+            if not path.exists():
+                path.parent.mkdir(exist_ok=True)
+                save_model(self.model, path)
+        if self.cfg.replay_every and iteration % self.cfg.replay_every == 0:
+            from mbb_suite.viz.training import record_training_evaluation   # viz sits beside experiments
+
+            record_training_evaluation(self.model, self.task, self.dir, iteration, self.cfg.replay_episodes,
+                                       seed=20_000 + self.cfg.seed * 100)
 
     def _on_training_end(self):
         self.bar.close()
@@ -198,6 +224,19 @@ def _truncate_progress(path: Path, timesteps: int) -> int:
     return int(rows[-1]["episodes"]) if rows else 0
 
 
+def _check_same_budget(run_dir: Path, total: int, overrides: dict) -> None:
+    """A results folder holds one budget: reusing it with another one would mix runs silently."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+    if old.get("total_timesteps") != total or old.get("run", {}).get("overrides", {}) != json.loads(
+            json.dumps(overrides, default=str)):
+        raise ValueError(f"{run_dir} holds a run with {old.get('total_timesteps')} steps and overrides "
+                         f"{old.get('run', {}).get('overrides')}, but {total} steps and {overrides} were asked for: "
+                         f"use another --out (or delete that folder)")
+
+
 def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     """The SB3 model of a cell, from ``baselines/<algo>.yml`` plus the MBB settings."""
     hyper = hyperparameters(cfg.algo, _env_id(task))
@@ -209,11 +248,12 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     policy_kwargs.update(features_extractor_class=TaskScaledFeatures, features_extractor_kwargs={"task": str(task.path)})
     vm = None
     if cfg.variant != "baseline":
-        vm = value.load(cfg.vm or default_vm_path(task, cfg.variant), task=task, gamma=hyper["gamma"])
+        vm = value.load(cfg.vm or default_vm_path(task, cfg.variant, hyper["gamma"]), task=task, gamma=hyper["gamma"])
     common = dict(seed=cfg.seed, device="cpu", verbose=0)
     if cfg.algo == "ppo":
-        if vm is not None:
+        if vm is not None:   # no V^pi head; a ghost V^pi for replays and the gradient figures
             policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"]["pi"], vf=[])
+            policy_kwargs["ghost_critic"] = True
         policy_kwargs.update(optimizer_class=PerTensorClippedAdam,
                              optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
         return MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
@@ -232,12 +272,13 @@ def train(cfg: RunConfig) -> Path:
     torch.set_num_threads(1)
     task = task_lib.load(cfg.task)
     run_dir = cfg.run_dir()
+    hyper = hyperparameters(cfg.algo, _env_id(task))
+    total = int(cfg.timesteps or hyper["n_timesteps"])
+    _check_same_budget(run_dir, total, cfg.overrides)
     if (run_dir / "DONE").exists():
         print(f"{run_dir}: finished earlier, skipped")
         return run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    hyper = hyperparameters(cfg.algo, _env_id(task))
-    total = int(cfg.timesteps or hyper["n_timesteps"])
     env = _make_env(task, cfg.seed)
     algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
     checkpoint = run_dir / "checkpoint.zip"
@@ -249,7 +290,8 @@ def train(cfg: RunConfig) -> Path:
     else:
         (run_dir / "progress.csv").unlink(missing_ok=True)
         model = build_model(cfg, task, env)
-    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant)) if cfg.variant != "baseline" else None)
+    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant, hyper["gamma"])) if cfg.variant != "baseline"
+                         else None)
     config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
               "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
               "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
@@ -258,6 +300,12 @@ def train(cfg: RunConfig) -> Path:
     write_text(run_dir / "config.json", json.dumps(config, indent=2, default=str))
     row_every = model.n_steps if cfg.algo == "ppo" else 1000
     callback = _Progress(cfg, run_dir, task, row_every, total, episodes)
+    if cfg.gradient_probe:
+        if cfg.algo != "ppo" or cfg.variant == "baseline":
+            raise ValueError("gradient_probe needs a PPO MBB variant (it compares V^M and ghost V^pi advantages)")
+        from mbb_suite.rl.gradients import GradientProbe
+
+        model.batch_hooks = [GradientProbe(run_dir / "probe", task)]
     model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback, reset_num_timesteps=False)
     save_model(model, run_dir / "model.zip")
     write_text(run_dir / "DONE", f"{model.num_timesteps}\n")

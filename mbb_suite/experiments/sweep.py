@@ -6,7 +6,8 @@ x ``seeds`` and the ``timesteps`` budget; every combination is a cell of :mod:`r
 already finished are skipped, a killed one resumes, and a failing cell is reported without stopping
 the others.
 
-Backends: ``local`` (default) a process pool over the cores, one torch thread per job; ``ray`` one
+Backends: ``local`` (default) a process pool over the cores, one torch thread per job; ``inline``
+the cells one after the other in this process; ``ray`` one
 Ray task per cell with one CPU each, on the cluster at ``--address`` or on a local Ray instance.
 """
 
@@ -40,6 +41,10 @@ class Sweep:
     eval_every: int
     eval_episodes: int
     overrides: dict = field(default_factory=dict)
+    snapshot_iterations: tuple[int, ...] = ()
+    replay_every: int = 0
+    replay_episodes: int = 2
+    gradient_probe: bool = False
 
     def cells(self, out: str | None = None) -> list[RunConfig]:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
@@ -54,6 +59,10 @@ class Sweep:
                             cells.append(RunConfig(task=task, algo=algo, variant=variant, lam=lam, seed=seed,
                                                    timesteps=self.timesteps, out=out or self.out,
                                                    eval_every=self.eval_every, eval_episodes=self.eval_episodes,
+                                                   snapshot_iterations=self.snapshot_iterations,
+                                                   replay_every=self.replay_every,
+                                                   replay_episodes=self.replay_episodes,
+                                                   gradient_probe=self.gradient_probe,
                                                    overrides=dict(self.overrides.get(algo, {}))))
         return cells
 
@@ -86,13 +95,24 @@ def load_sweep(path: "str | Path") -> Sweep:
     out = r.string("out", "results")
     eval_every = r.integer("eval_every", 10240, positive=True)
     eval_episodes = r.integer("eval_episodes", 5, positive=True)
+    snapshots = r._raw("snapshot_iterations", [])
+    if not isinstance(snapshots, list) or not all(isinstance(k, int) and not isinstance(k, bool) and k >= 0
+                                                  for k in snapshots):
+        raise r.error("snapshot_iterations", f"expected a list of iterations >= 0, got {snapshots!r}")
+    replay_every = r.integer("replay_every", 0) if "replay_every" in r.table else 0
+    if replay_every < 0:
+        raise r.error("replay_every", f"expected an iteration count >= 0 (0: no recordings), got {replay_every}")
+    replay_episodes = r.integer("replay_episodes", 2, positive=True)
+    probe = r._raw("gradient_probe", False)
+    if not isinstance(probe, bool):
+        raise r.error("gradient_probe", f"expected true or false, got {probe!r}")
     overrides = r._raw("overrides", {})
     if not isinstance(overrides, dict) or not all(k in ("ppo", "td3") and isinstance(v, dict)
                                                   for k, v in overrides.items()):
         raise r.error("overrides", "expected tables [overrides.ppo] / [overrides.td3] of hyper-parameters")
     r.done()
     return Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
-                 eval_episodes, overrides)
+                 eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe)
 
 
 def _run_cell(cfg_fields: dict) -> dict:
@@ -123,7 +143,11 @@ def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, 
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=len(jobs), desc=f"sweep {sweep.name} ({backend})", unit="cell", disable=not progress)
     results = []
-    if backend == "local":
+    if backend == "inline":   # one cell after the other in this process (tests, debugging)
+        for job in jobs:
+            results.append(_run_cell(job))
+            bar.update()
+    elif backend == "local":
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
             for future in as_completed([pool.submit(_run_cell, job) for job in jobs]):
                 results.append(future.result())
@@ -151,7 +175,7 @@ def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, 
             if started:
                 ray.shutdown()
     else:
-        raise ValueError(f"unknown backend {backend!r}, expected 'local' or 'ray'")
+        raise ValueError(f"unknown backend {backend!r}, expected 'local', 'inline' or 'ray'")
     bar.close()
     return sorted(results, key=lambda r: r["cell"])
 

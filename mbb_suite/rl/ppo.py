@@ -12,6 +12,12 @@ the Monte-Carlo returns of the batch for the "update" rule, and the per-batch st
 fine-tune V^M only in iterations whose summed Monte-Carlo returns reach the summed V^M predictions
 (reference code rule, D8), and logs ``mbb/vm_updated``. ``baseline`` is plain PPO with its learned
 V^pi, through the same buffer and optimiser, so the arms differ only in the baseline.
+
+An MBB run can also train a *ghost* V^pi (``policy_kwargs=dict(ghost_critic=True)``, as the
+reference code did): a 64-64 tanh critic fitted to its own TD(lambda) returns every iteration but
+never used for the advantages. It gives the baseline's advantages on the MBB run's own samples
+(figures 5 and 6) and V^pi along replayed paths. It draws its initial weights and minibatches from
+its own generators, so a run with a ghost takes exactly the same policy steps as one without.
 """
 
 from __future__ import annotations
@@ -22,7 +28,34 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.policies import ActorCriticPolicy
 
+from mbb_suite.rl.common import PerTensorClippedAdam
+
 VARIANTS = ("baseline", "vi-fixed", "vi-update", "mpc-fixed", "mpc-update")
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, episode_starts: np.ndarray, last_values: np.ndarray,
+        last_dones: np.ndarray, gamma: float, lam: float) -> np.ndarray:
+    """GAE(lambda) advantages ``(T, n_envs)`` exactly as SB3's buffer computes them, for any values.
+
+    ``episode_starts[t]`` marks that step t began an episode; ``last_values``/``last_dones`` are the
+    value of and the done flag after the last step (the rollout cut)."""
+    advantages = np.zeros_like(rewards, dtype=np.float64)
+    running = np.zeros(rewards.shape[1:])
+    for t in reversed(range(len(rewards))):
+        next_non_terminal = 1.0 - (last_dones if t == len(rewards) - 1 else episode_starts[t + 1])
+        next_values = last_values if t == len(rewards) - 1 else values[t + 1]
+        delta = rewards[t] + gamma * next_values * next_non_terminal - values[t]
+        running = delta + gamma * lam * next_non_terminal * running
+        advantages[t] = running
+    return advantages
+
+
+def _ghost_network(features_dim: int) -> torch.nn.Module:
+    seed = torch.initial_seed() % 2**31
+    with torch.random.fork_rng(devices=[]):    # the policy's own random stream is left untouched
+        torch.manual_seed(seed + 7919)
+        return torch.nn.Sequential(torch.nn.Linear(features_dim, 64), torch.nn.Tanh(), torch.nn.Linear(64, 64),
+                                   torch.nn.Tanh(), torch.nn.Linear(64, 1))
 
 
 class MBBPolicy(ActorCriticPolicy):
@@ -32,11 +65,15 @@ class MBBPolicy(ActorCriticPolicy):
     SB3's own value head is not built into the graph (its output is never used).
     """
 
-    def __init__(self, observation_space, action_space, lr_schedule, *args, value_model: torch.nn.Module, **kwargs):
+    def __init__(self, observation_space, action_space, lr_schedule, *args, value_model: torch.nn.Module,
+                 ghost_critic: bool = False, **kwargs):
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
         self.value_model = value_model
+        self.ghost = _ghost_network(self.features_dim) if ghost_critic else None
         # SB3 built the optimiser before V^M was attached: rebuild it so "update" variants can train V^M.
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        # The ghost has its own optimiser (MBBPPO), so PPO's loss never moves it.
+        params = [p for name, p in self.named_parameters() if not name.startswith("ghost.")]
+        self.optimizer = self.optimizer_class(params, lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def _actions(self, obs):
         features = self.extract_features(obs, self.pi_features_extractor)
@@ -55,6 +92,12 @@ class MBBPolicy(ActorCriticPolicy):
     def evaluate_actions(self, obs, actions):
         distribution = self._actions(obs)
         return self.value_model(obs), distribution.log_prob(actions), distribution.entropy()
+
+    def ghost_values(self, obs: torch.Tensor) -> torch.Tensor:
+        """The ghost V^pi of ``obs`` (raw observations), ``(N, 1)``."""
+        if self.ghost is None:
+            raise ValueError("this policy has no ghost critic (policy_kwargs ghost_critic=True)")
+        return self.ghost(self.extract_features(obs, self.vf_features_extractor))
 
 
 class MBBRolloutBuffer(RolloutBuffer):
@@ -76,6 +119,7 @@ class MBBRolloutBuffer(RolloutBuffer):
         super().reset()
         self.raw_advantages = np.zeros_like(self.advantages)
         self.mc_returns = np.zeros_like(self.advantages)
+        self.ghost_values = self.ghost_raw_advantages = None   # set by MBBPPO when it trains a ghost V^pi
 
     def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
         super().compute_returns_and_advantage(last_values, dones)
@@ -103,6 +147,7 @@ class MBBPPO(PPO):
             raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
         self.variant = variant
         self.vm_updates: list[bool] = []
+        self.batch_hooks: list = []   # called as hook(model) with each full batch, before the update
         kwargs.setdefault("rollout_buffer_class", MBBRolloutBuffer)
         kwargs["normalize_advantage"] = False  # standardised per batch in the buffer (D8)
         if value_model is not None:
@@ -113,6 +158,23 @@ class MBBPPO(PPO):
         super().__init__(policy, env, **kwargs)
         if value_model is not None:
             self._set_vm_trainable(False)
+        if self.ghost is not None:
+            self.ghost_optimizer = PerTensorClippedAdam(self.ghost.parameters(), lr=self.lr_schedule(1), eps=1e-5,
+                                                        max_grad_norm=0.5)
+            self._ghost_rng = np.random.default_rng(self.seed)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "batch_hooks", "ghost_optimizer", "_ghost_rng"]
+
+    @property
+    def ghost(self) -> torch.nn.Module | None:
+        return getattr(getattr(self, "policy", None), "ghost", None)   # no policy yet while SB3 loads
+
+    def v_pi(self, obs: torch.Tensor) -> torch.Tensor | None:
+        """V^pi of raw observations: the learned critic (``baseline``), the ghost, or None (no ghost)."""
+        if self.variant == "baseline":
+            return self.policy.predict_values(obs)
+        return self.policy.ghost_values(obs) if self.ghost is not None else None
 
     @property
     def value_model(self) -> torch.nn.Module | None:
@@ -127,7 +189,36 @@ class MBBPPO(PPO):
         buffer = self.rollout_buffer
         return bool(buffer.mc_returns.sum() >= buffer.values.sum())
 
+    def _train_ghost(self) -> None:
+        """Ghost advantages on this batch, then fit the ghost to its TD(lambda) returns (PPO's epochs)."""
+        if not hasattr(self, "ghost_optimizer"):   # a loaded model: its optimiser is not saved
+            self.ghost_optimizer = PerTensorClippedAdam(self.ghost.parameters(), lr=self.lr_schedule(1), eps=1e-5,
+                                                        max_grad_norm=0.5)
+            self._ghost_rng = np.random.default_rng(self.seed)
+        buffer = self.rollout_buffer
+        obs = torch.as_tensor(buffer.observations.reshape(-1, *self.observation_space.shape), device=self.device)
+        with torch.no_grad():
+            values = self.policy.ghost_values(obs).cpu().numpy().reshape(buffer.buffer_size, buffer.n_envs)
+            last = self.policy.ghost_values(torch.as_tensor(self._last_obs, device=self.device)).cpu().numpy().ravel()
+        advantages = gae(buffer.rewards, values, buffer.episode_starts, last,
+                         np.asarray(self._last_episode_starts, dtype=np.float32), self.gamma, self.gae_lambda)
+        buffer.ghost_values, buffer.ghost_raw_advantages = values, advantages
+        targets = torch.as_tensor((advantages + values).reshape(-1, 1), dtype=torch.float32, device=self.device)
+        for _ in range(self.n_epochs):
+            order = self._ghost_rng.permutation(len(obs))
+            for start in range(0, len(obs), self.batch_size):
+                idx = order[start:start + self.batch_size]
+                loss = torch.nn.functional.mse_loss(self.policy.ghost_values(obs[idx]), targets[idx])
+                self.ghost_optimizer.zero_grad()
+                loss.backward()
+                self.ghost_optimizer.step()
+        self.ghost_optimizer.zero_grad()
+
     def train(self) -> None:
+        if self.ghost is not None:
+            self._train_ghost()
+        for hook in self.batch_hooks:
+            hook(self)
         if self.variant != "baseline":
             update = self.variant.endswith("-update") and self.update_rule_fires()
             self._set_vm_trainable(update)

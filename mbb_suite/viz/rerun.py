@@ -107,6 +107,8 @@ class EpisodeRecord:
     rewards: np.ndarray
     events: list[str]
     plans: np.ndarray | None = None   # (T, K, 2) planned positions of a planning policy at each step
+    scalars: dict[str, np.ndarray] | None = None   # extra per-frame series (T+1,), e.g. values/vm
+    iteration: int | None = None      # training iteration of the policy (training recordings)
 
     @property
     def steps(self) -> int:
@@ -308,6 +310,20 @@ def _log_episode(rec: rr.RecordingStream, task: task_lib.Task, ep: EpisodeRecord
     ticks = offset + np.arange(frames)
     frame_index = [rr.TimeColumn(TIMELINE, sequence=ticks)]
     step_index = [rr.TimeColumn(TIMELINE, sequence=ticks[1:])]
+    if ep.iteration is not None:   # training recordings: also an `iteration` timeline
+        frame_index.append(rr.TimeColumn("iteration", sequence=np.full(frames, ep.iteration)))
+        step_index.append(rr.TimeColumn("iteration", sequence=np.full(frames - 1, ep.iteration)))
+        rec.send_columns("iteration", indexes=frame_index,
+                         columns=rr.Scalars.columns(scalars=np.full(frames, float(ep.iteration))))
+    for name, series in (ep.scalars or {}).items():
+        series = np.asarray(series, dtype=float)
+        if series.shape != (frames,):
+            raise ValueError(f"episode {ep.index}: scalar series {name!r} must have {frames} values, got {series.shape}")
+        finite = np.isfinite(series)   # e.g. no advantage at the terminal frame
+        index = [rr.TimeColumn(TIMELINE, sequence=ticks[finite])]
+        if ep.iteration is not None:
+            index.append(rr.TimeColumn("iteration", sequence=np.full(int(finite.sum()), ep.iteration)))
+        rec.send_columns(name, indexes=index, columns=rr.Scalars.columns(scalars=series[finite]))
 
     translation, quaternion = poses(task, ep.states)
     rec.send_columns("robot", indexes=frame_index,
@@ -362,12 +378,16 @@ def _check_predicted(task: task_lib.Task, predicted, ep: EpisodeRecord) -> np.nd
     return _to_world(task, p, 0.0) if p.shape[2] == 2 else p
 
 
-def _blueprint() -> rrb.Blueprint:
+def _blueprint(series: Sequence[str] = ()) -> rrb.Blueprint:
+    """3-D arena view beside time series: reward, event, action, then one view per extra series group."""
+    groups = sorted({name.split("/")[0] for name in series})
+    extra = [rrb.TimeSeriesView(name=g, contents=[f"/{g}/**", f"/{g}"]) for g in groups]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="scene", origin="/",
                               contents=["/arena/**", "/robot/**", "/rays/**", "/trajectory", "/mpc/**"]),
             rrb.Vertical(
+                *extra,
                 rrb.TimeSeriesView(name="reward", contents=["/reward"]),
                 rrb.TimeSeriesView(name="event", contents=["/event"]),
                 rrb.TimeSeriesView(name="action", contents=["/action"]),
@@ -398,7 +418,8 @@ def write_recording(env: MBBEnv, episodes: Sequence[EpisodeRecord], out: str | o
     tmp = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp"   # same directory: os.replace is atomic
     rec = rr.RecordingStream("mbb_suite", recording_id=uuid.uuid4())
     try:
-        rec.save(tmp, default_blueprint=_blueprint())
+        series = sorted({name for ep in episodes for name in (ep.scalars or {})})
+        rec.save(tmp, default_blueprint=_blueprint(series))
         rec.send_recording_name(name or f"{task.name}: {len(episodes)} episode(s)")
         rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         _log_arena(rec, task)
@@ -467,8 +488,9 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
         "replay", help="record episodes of a task into a Rerun .rrd file",
         description="Run episodes of a task with a policy and write them to a Rerun .rrd file "
                     "(open it with `rerun FILE`).")
-    parser.add_argument("--task", required=True,
-                        help=f"task name ({', '.join(task_lib.available())}) or path to a task .toml")
+    parser.add_argument("--task", help=f"task name ({', '.join(task_lib.available())}) or path to a task .toml")
+    parser.add_argument("--run", help="a training run folder (results/<task>/<cell>/seed<k>): re-render its trained "
+                                      "policy with V^M, V^pi and advantages (default out: RUN/replay_final.rrd)")
     parser.add_argument("--policy", default="random",
                         help="random | vi-greedy | mpc (its plan is drawn) | path to a model.zip or run dir")
     parser.add_argument("--episodes", type=_positive_int, default=1, help="number of episodes (default: 1)")
@@ -479,6 +501,18 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    if (args.task is None) == (args.run is None):
+        print("error: give exactly one of --task (with --policy) or --run")
+        return 2
+    if args.run is not None:
+        from mbb_suite.viz.training import replay_run
+
+        summary = replay_run(args.run, args.episodes, args.seed, args.out)
+        for k, (event, steps, ret) in enumerate(zip(summary["events"], summary["steps"], summary["returns"])):
+            print(f"episode {k} (seed {args.seed + k}): {event} after {steps} steps, return {ret:g}")
+        print(f"wrote {summary['path']} ({summary['model']}; series: {', '.join(summary['series'])})")
+        print(f"open it with: rerun {summary['path']}")
+        return 0
     try:
         task = task_lib.load(args.task)
     except task_lib.TaskError as exc:
