@@ -58,23 +58,41 @@ def _cmd_scene(args) -> int:
     return 0
 
 
-DEMO_POLICIES = {"car": "vi-greedy", "quadrotor": "random", "trap_goal": "random"}
-
-
 def _cmd_demo(args) -> int:
-    """Build every scene, run one seeded episode per task (the car with the greedy policy on its
-    shipped VI solution, the quadrotors with random thrusts), write a PNG and a Rerun recording."""
+    """The main job at a small budget: PPO baseline vs VI-fixed on the car, trained side by side, with
+    their learning curve, Rerun recordings of training and of the trained MBB policy, a picture of
+    every task and an episode of the greedy policy on the shipped VI solution."""
+    from mbb_suite.experiments import curves
+    from mbb_suite.experiments.sweep import Sweep, run_sweep
     from mbb_suite.viz import rerun as viz
+    from mbb_suite.viz.training import replay_run
 
     out = Path(args.out)
-    for name, policy in DEMO_POLICIES.items():
-        png = render_task(name, out / f"{name}.png")
-        rrd = out / f"{name}.rrd"
-        summary = viz.record_episodes(name, policy, episodes=1, out=rrd, seed=args.seed)
-        print(f"{name:10s} {policy} episode: {summary['steps'][0]} steps, event {summary['events'][0]!r}, "
-              f"return {summary['returns'][0]:+.0f}")
-        print(f"{'':10s} picture  {png}")
-        print(f"{'':10s} replay   {rrd}   (open: rerun {rrd})")
+    for name in ("car", "quadrotor", "trap_goal"):
+        print(f"picture   {render_task(name, out / f'{name}.png')}")
+    greedy = viz.record_episodes("car", "vi-greedy", episodes=1, out=out / "car_vi_greedy.rrd", seed=args.seed)
+    print(f"car VI-greedy episode: {greedy['events'][0]} after {greedy['steps'][0]} steps -> {greedy['path']}")
+
+    sweep = Sweep(name="demo", path=out, tasks=("car",), algos=("ppo",), variants=("baseline", "vi-fixed"),
+                  lams=(args.lam,), seeds=(args.seed,), timesteps=args.timesteps, out=str(out / "results"),
+                  eval_every=max(1024, args.timesteps // 5), eval_episodes=2,
+                  replay_every=max(1, args.timesteps // 1024 // 4), replay_episodes=1)
+    print(f"training PPO baseline and vi-fixed (lambda {args.lam:g}) on the car for {args.timesteps} steps each ...")
+    for status in run_sweep(sweep, workers=2):
+        if status["status"] == "failed":
+            print(f"error: {status['cell']}: {status['error']}")
+            return 1
+    cells = {v: out / "results" / "car" / f"ppo-{v}-lam{args.lam:g}" for v in sweep.variants}
+    curve = curves.plot_cells(cells, out / "car_curve.png", title=f"car, λ = {args.lam:g}, {args.timesteps} steps, "
+                                                                  f"seed {args.seed}")
+    replay = replay_run(cells["vi-fixed"] / f"seed{args.seed}", episodes=2, seed=args.seed,
+                        out=out / "car_vi-fixed.rrd")
+    for variant, cell in cells.items():
+        _, returns, _ = curves.load_cell(cell)
+        print(f"{variant:9s} average return of the last 100 episodes: {returns[0, -1]:+.0f}   "
+              f"training recording: {cell / f'seed{args.seed}' / 'replay.rrd'}")
+    print(f"learning curve  {curve}  (numbers: {curve.with_suffix('.csv')})")
+    print(f"trained vi-fixed policy: {', '.join(replay['events'])} -> {replay['path']}  (open: rerun {replay['path']})")
     return 0
 
 
@@ -98,9 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out")
     p.set_defaults(func=_cmd_scene)
 
-    p = sub.add_parser("demo", help="render each task and record one episode per task to Rerun")
+    p = sub.add_parser("demo", help="train PPO baseline vs VI-fixed on the car (small budget), plot, record")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, default=30720, help="steps per arm (default 30 iterations)")
+    p.add_argument("--lam", type=float, default=0.95, help="GAE lambda of both arms")
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite import mpc, vi

@@ -6,14 +6,28 @@ import mujoco
 from mbb_suite import cli
 
 
-def test_demo_writes_a_picture_and_a_recording_per_task(tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path)]) == 0
+def test_demo_trains_both_arms_and_writes_curve_pictures_and_recordings(tmp_path, capsys):
+    assert cli.main(["demo", "--out", str(tmp_path), "--timesteps", "2048"]) == 0
     out = capsys.readouterr().out
     for name in ("car", "quadrotor", "trap_goal"):
-        png, rrd = tmp_path / f"{name}.png", tmp_path / f"{name}.rrd"
-        assert matplotlib.image.imread(png).shape[:2] == (480, 480)
-        assert rrd.stat().st_size > 10_000 and str(rrd) in out
-    assert "car        vi-greedy episode" in out and "event 'goal'" in out
+        assert matplotlib.image.imread(tmp_path / f"{name}.png").shape[:2] == (480, 480)
+    assert (tmp_path / "car_curve.png").exists() and (tmp_path / "car_curve.csv").read_text().count("\n") > 2
+    for path in ("car_vi_greedy.rrd", "car_vi-fixed.rrd", "results/car/ppo-vi-fixed-lam0.95/seed0/replay.rrd",
+                 "results/car/ppo-baseline-lam0.95/seed0/replay.rrd"):
+        assert (tmp_path / path).stat().st_size > 10_000, path
+    assert "car VI-greedy episode: goal" in out and str(tmp_path / "car_vi-fixed.rrd") in out
+    assert "baseline  average return" in out and "vi-fixed  average return" in out
+
+
+def test_replay_of_a_training_run(tmp_path, capsys):
+    from mbb_suite.experiments import runner
+
+    run = runner.train(runner.RunConfig(task="car", variant="vi-fixed", timesteps=256, out=str(tmp_path),
+                                        eval_every=256, eval_episodes=1, overrides={"n_steps": 256, "n_epochs": 1}))
+    assert cli.main(["replay", "--run", str(run), "--episodes", "1"]) == 0
+    assert (run / "replay_final.rrd").stat().st_size > 10_000
+    assert "series: advantage, values/vm, values/vpi" in capsys.readouterr().out
+    assert cli.main(["replay", "--run", str(run), "--task", "car"]) == 2   # one of --task / --run
 
 
 def test_scene_export_compiles(tmp_path):

@@ -6,6 +6,7 @@ import pytest
 import torch
 from gymnasium.wrappers import TimeLimit
 from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
 import mbb_suite  # noqa: F401
@@ -193,3 +194,57 @@ def test_variant_arguments_are_checked():
         MBBPPO("MlpPolicy", gym.make("MBB/Car-v0"), variant="vi-sometimes", **PPO_KW)
     with pytest.raises(ValueError, match="takes no value_model"):
         MBBTD3("MlpPolicy", gym.make("MBB/Car-v0"), variant="baseline", value_model=MLPValue(11))
+
+
+def _policy_params(model):
+    return [p.detach().clone() for n, p in model.policy.named_parameters() if not n.startswith("ghost.")]
+
+
+def test_ghost_critic_changes_no_policy_step_and_learns_its_returns(tmp_path):
+    runs = {}
+    for ghost in (False, True):
+        torch.manual_seed(0)
+        vm = MLPValue(14)
+        model = MBBPPO("MlpPolicy", gym.make("MBB/Quadrotor-v0"), variant="vi-fixed", value_model=vm,
+                       policy_kwargs=dict(ghost_critic=ghost), **PPO_KW)
+        model.learn(3 * PPO_KW["n_steps"])
+        runs[ghost] = model
+    for a, b in zip(_policy_params(runs[False]), _policy_params(runs[True])):
+        assert torch.equal(a, b)   # the ghost has its own random streams and optimiser
+    model = runs[True]
+    buf = model.rollout_buffer
+    # the ghost advantages are GAE(lambda) of the ghost's values on the same batch
+    assert buf.ghost_raw_advantages.shape == buf.raw_advantages.shape
+    assert not np.allclose(buf.ghost_raw_advantages, buf.raw_advantages)
+    # fitting moves the ghost towards its TD(lambda) targets on this batch
+    obs = torch.as_tensor(buf.observations.reshape(-1, 14))
+    targets = (buf.ghost_raw_advantages + buf.ghost_values).reshape(-1)
+    with torch.no_grad():
+        before = float(((model.policy.ghost_values(obs).numpy().ravel() - targets) ** 2).mean())
+    model._train_ghost()
+    with torch.no_grad():
+        after = float(((model.policy.ghost_values(obs).numpy().ravel()
+                        - (buf.ghost_raw_advantages + buf.ghost_values).reshape(-1)) ** 2).mean())
+    assert after < before
+    # saved and loaded with the model; V^pi of an MBB run is its ghost
+    model.save(tmp_path / "m.zip")
+    loaded = MBBPPO.load(tmp_path / "m.zip", device="cpu")
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.v_pi(obs[:5]), model.policy.ghost_values(obs[:5]))
+    assert runs[False].v_pi(obs[:5]) is None
+
+
+def test_gae_matches_sb3_buffer_for_any_values():
+    from mbb_suite.rl.ppo import gae
+
+    rng = np.random.default_rng(0)
+    T = 50
+    buffer = RolloutBuffer(T, gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2,)), gamma=0.99, gae_lambda=0.9)
+    starts = (rng.random(T) < 0.1).astype(np.float32)
+    for t in range(T):
+        buffer.add(rng.normal(size=(1, 3)), rng.normal(size=(1, 2)), rng.normal(size=1), starts[t:t + 1],
+                   torch.as_tensor(rng.normal(size=(1,))), torch.zeros(1))
+    last, done = torch.as_tensor(rng.normal(size=(1,))), np.array([False])
+    buffer.compute_returns_and_advantage(last, done)
+    ours = gae(buffer.rewards, buffer.values, buffer.episode_starts, last.numpy(), done.astype(np.float32), 0.99, 0.9)
+    np.testing.assert_allclose(ours, buffer.advantages, rtol=1e-5, atol=1e-5)

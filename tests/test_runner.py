@@ -67,3 +67,46 @@ def test_missing_vm_artifact_is_reported(tmp_path):
     cfg = _cfg(tmp_path, variant="vi-fixed", vm=str(tmp_path / "nope.pt"))
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         runner.train(cfg)
+
+
+def test_snapshots_replays_and_trap_columns(tmp_path):
+    """Snapshots after the asked iterations, a training recording every N iterations, trap/collision rates."""
+    rr_chunk = pytest.importorskip("rerun.chunk")
+    from mbb_suite.rl import MBBPPO
+    from mbb_suite.viz.training import replay_run
+
+    cfg = _cfg(tmp_path, task="trap_goal", variant="vi-fixed", snapshot_iterations=(1, 3), replay_every=2,
+               replay_episodes=1)
+    run_dir = runner.train(cfg)
+    assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["iter001.zip", "iter003.zip"]
+    first, third = (MBBPPO.load(run_dir / "snapshots" / f"iter00{k}.zip", device="cpu") for k in (1, 3))
+    assert (first.num_timesteps, third.num_timesteps) == (256, 768)
+    rows = _rows(run_dir)
+    assert all(0.0 <= float(r["trap_rate"]) <= 1.0 for r in rows if r["trap_rate"] not in ("", "nan"))
+    assert sorted(p.name for p in (run_dir / "replay").iterdir()) == ["iter000.npz", "iter002.npz"]
+
+    def entities(path):
+        found, timelines = {}, set()
+        for chunk in rr_chunk.RrdReader(path).stream():
+            if not chunk.is_static:
+                found[chunk.entity_path] = found.get(chunk.entity_path, 0) + chunk.num_rows
+                timelines.update(chunk.timeline_names)
+        return found, timelines
+
+    found, timelines = entities(run_dir / "replay.rrd")
+    assert {"/robot", "/rays", "/values/vm", "/values/vpi", "/advantage", "/iteration"} <= set(found)
+    assert timelines == {"step", "iteration"}
+    assert found["/values/vm"] == found["/robot"] - 2   # 2 episodes: no value at their terminal frames
+
+    summary = replay_run(run_dir, episodes=1, seed=3)
+    assert summary["series"] == ["advantage", "values/vm", "values/vpi"] and summary["model"].endswith("model.zip")
+    found, _ = entities(summary["path"])
+    assert found["/advantage"] == summary["steps"][0]
+
+
+def test_a_results_folder_holds_one_budget(tmp_path):
+    runner.train(_cfg(tmp_path, timesteps=512))
+    with pytest.raises(ValueError, match="holds a run with 512 steps"):
+        runner.train(_cfg(tmp_path, timesteps=1024))
+    with pytest.raises(ValueError, match="overrides"):
+        runner.train(_cfg(tmp_path, timesteps=512, overrides={**QUICK, "n_epochs": 2}))

@@ -64,3 +64,21 @@ def test_sweep_cells_cover_the_product(tmp_path):
 def test_bad_sweep_file_names_the_field(tmp_path, old, new, field):
     with pytest.raises(TaskError, match=f"'{field}'"):
         load_sweep(_write(tmp_path, SWEEP.replace(old, new)))
+
+
+def test_sweep_passes_snapshots_replays_and_probe_to_its_cells(tmp_path):
+    text = SWEEP + ""
+    text = text.replace("eval_episodes = 1", "eval_episodes = 1\nsnapshot_iterations = [20, 40]\nreplay_every = 5\n"
+                                             "gradient_probe = true")
+    (cell, second) = load_sweep(_write(tmp_path, text)).cells()
+    assert cell.snapshot_iterations == (20, 40) and cell.replay_every == 5 and cell.gradient_probe
+
+
+@pytest.mark.parametrize("line, field", [
+    ("gradient_probe = 1", "gradient_probe"),
+    ("snapshot_iterations = [-1]", "snapshot_iterations"),
+    ("replay_every = -2", "replay_every"),
+])
+def test_bad_sweep_extras_name_the_field(tmp_path, line, field):
+    with pytest.raises(TaskError, match=f"'{field}'"):
+        load_sweep(_write(tmp_path, SWEEP.replace("eval_episodes = 1", f"eval_episodes = 1\n{line}")))

@@ -272,9 +272,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
     overall = iqm_intervals({v: np.stack([x[:n] for x in xs], axis=1) for v, xs in success_by_variant.items()})
     for v, (point, low, high) in overall.items():
         rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
-                     "success_iqm_high": high, **{k: math.nan for k in ("return_mean", "return_std", "success_mean",
-                                                                        "success_std", "return_iqm", "return_iqm_low",
-                                                                        "return_iqm_high")}})
+                     "success_iqm_high": high})   # returns have no common scale across tasks: left empty
     out_dir = results / "figures"
     _markdown_table(out_dir / "table1.md", rows, budget)
     plt = _plt()
@@ -446,6 +444,7 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
     minibatch gradients of an advantage type, EST(N) the mean over N contiguous samples, averaged over
     ``windows`` random windows while a window spans at most ``max_window_minibatches`` minibatches."""
     rng = np.random.default_rng(seed)
+    grads = {k: np.asarray(g, dtype=np.float64) for k, g in grads.items()}
     total = len(next(iter(grads.values())))
     gt = {k: g.mean(axis=0) for k, g in grads.items()}
     prefix = {k: np.concatenate([np.zeros((1, g.shape[1])), np.cumsum(g, axis=0)]) for k, g in grads.items()}
@@ -558,7 +557,7 @@ def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, 
         for b, d in zip(bins, data):
             q = np.percentile(d, [0, 25, 50, 75, 100])
             rows.append({"panel": "a", "series": series, "x": b, "min": q[0], "q25": q[1], "median": q[2],
-                         "q75": q[3], "max": q[4], "value": math.nan})
+                         "q75": q[3], "max": q[4]})
     ax_a.set_xticks(bins, [str(b) for b in bins])
     ax_a.set(xlabel=f"iteration bin ({bin_iterations} iterations each)", ylabel="advantage estimate (raw)",
              title="(a) advantage ranges")
@@ -569,9 +568,8 @@ def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, 
     for series, colour, name in (("baseline", "#1f77b4", "baseline (ghost V^π)"), ("mbb", "#ff7f0e", "VI-fixed")):
         values = [probe_rows[i][f"sigma_{series}"] for i in its]
         ax_b.plot(its, values, ".", color=colour, label=name, ms=4)
-        rows += [{"panel": "b", "series": series, "x": i, "value": v,
-                  **{k: math.nan for k in ("min", "q25", "median", "q75", "max")}} for i, v in zip(its, values)]
-    ax_b.set(xlabel="training iteration", ylabel="largest singular value of Cov(g_i), K = 1024",
+        rows += [{"panel": "b", "series": series, "x": i, "value": v} for i, v in zip(its, values)]
+    ax_b.set(xlabel="training iteration", ylabel="largest singular value of Cov(g_i) (K = 1024 or the batch)",
              title="(b) policy-gradient variance")
     ax_b.legend(fontsize=8)
     ax_b.grid(alpha=0.3)

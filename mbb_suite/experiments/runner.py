@@ -224,8 +224,10 @@ def _truncate_progress(path: Path, timesteps: int) -> int:
     return int(rows[-1]["episodes"]) if rows else 0
 
 
-def _check_same_budget(run_dir: Path, total: int, overrides: dict) -> None:
+def check_cell(cfg: RunConfig) -> None:
     """A results folder holds one budget: reusing it with another one would mix runs silently."""
+    run_dir, overrides = cfg.run_dir(), cfg.overrides
+    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(task_lib.load(cfg.task)))["n_timesteps"])
     path = run_dir / "config.json"
     if not path.exists():
         return
@@ -274,7 +276,7 @@ def train(cfg: RunConfig) -> Path:
     run_dir = cfg.run_dir()
     hyper = hyperparameters(cfg.algo, _env_id(task))
     total = int(cfg.timesteps or hyper["n_timesteps"])
-    _check_same_budget(run_dir, total, cfg.overrides)
+    check_cell(cfg)
     if (run_dir / "DONE").exists():
         print(f"{run_dir}: finished earlier, skipped")
         return run_dir

@@ -127,6 +127,7 @@ def _run_cell(cfg_fields: dict) -> dict:
     cfg = RunConfig(**cfg_fields)
     try:
         run_dir = cfg.run_dir()
+        runner.check_cell(cfg)
         if (run_dir / "DONE").exists():
             return {"cell": cfg.label, "status": "skipped"}
         runner.train(cfg)

@@ -1,0 +1,196 @@
+"""Every paper target at the QUICK budget: PNG + CSV written, with the expected rows and finite numbers."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from mbb_suite import cli
+from mbb_suite.experiments import paper
+
+ROOT = Path(__file__).resolve().parents[1]
+PPO_VARIANTS = ["baseline", "vi-fixed", "vi-update", "mpc-fixed", "mpc-update"]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """All targets once, QUICK, in-process (``--workers 1``), into one results root."""
+    results = tmp_path_factory.mktemp("results")
+    assert cli.main(["figure", "all", "--quick", "--results", str(results), "--workers", "1"]) == 0
+    return results
+
+
+def _rows(results, name):
+    with (results / "figures" / f"{name}.csv").open() as fh:
+        reader = csv.DictReader(fh)
+        return reader.fieldnames, list(reader)
+
+
+def _finite(row, keys):
+    for k in keys:
+        assert row[k] != "" and math.isfinite(float(row[k])), (k, row)
+
+
+@pytest.mark.parametrize("name", paper.TARGETS)
+def test_target_writes_png_csv_and_metadata(quick, name):
+    png = quick / "figures" / f"{name}.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    meta = json.loads((quick / "figures" / f"{name}.json").read_text())
+    assert meta["quick"] is True and meta["cells"] and meta["wall_s"] >= 0
+    fields, rows = _rows(quick, name)
+    assert rows
+    for row in rows:   # every number present is finite; empty cells only where a field does not apply
+        for k, v in row.items():
+            if v not in ("",) and re.fullmatch(r"[-+0-9.eE]+|nan|inf|-inf", v):
+                assert math.isfinite(float(v)), (name, k, row)
+
+
+@pytest.mark.parametrize("name,tasks,series", [
+    ("fig2", ["car", "quadrotor"], PPO_VARIANTS),
+    ("fig7", ["car", "quadrotor"], ["baseline", "vi-fixed"]),
+])
+def test_curve_targets_have_every_task_series_and_metric(quick, name, tasks, series):
+    fields, rows = _rows(quick, name)
+    assert fields == paper.CURVE_FIELDS
+    metrics = {"mean_return", "success_rate"} if name == "fig2" else {"mean_return"}
+    seen = {(r["task"], r["series"], r["metric"]) for r in rows}
+    assert seen == {(t, s, m) for t in tasks for s in series for m in metrics}
+    for r in rows:
+        _finite(r, ["timesteps", "mean", "std", "seeds"])
+        assert float(r["std"]) == 0.0 and r["seeds"] == "1"   # one seed in QUICK
+
+
+def test_fig4_has_both_lambdas_for_mbb_and_baseline(quick):
+    _, rows = _rows(quick, "fig4")
+    seen = {(r["task"], r["series"]) for r in rows}
+    assert seen == {(t, f"{v} λ={lam}") for t, v in (("car", "baseline"), ("car", "vi-fixed"),
+                                                       ("quadrotor", "baseline"), ("quadrotor", "mpc-fixed"))
+                    for lam in ("0.95", "0.85")}
+
+
+def test_fig3_has_goal_and_trap_rates_and_trajectories(quick):
+    _, rows = _rows(quick, "fig3")
+    assert {(r["series"], r["metric"]) for r in rows} == {(v, m) for v in ("baseline", "vi-fixed")
+                                                          for m in ("success_rate", "trap_rate")}
+    assert all(0.0 <= float(r["mean"]) <= 1.0 for r in rows)
+    with (quick / "figures" / "fig3_trajectories.csv").open() as fh:
+        episodes = list(csv.DictReader(fh))
+    assert len(episodes) == 10 and {e["outcome"] for e in episodes} <= {"goal", "collision", "tilt", "trap", "timeout"}
+
+
+def test_table1_has_every_variant_and_task_with_iqm_inside_its_interval(quick):
+    fields, rows = _rows(quick, "table1")
+    assert fields == paper.TABLE_FIELDS
+    assert {(r["task"], r["variant"]) for r in rows} == {(t, v) for t in ("car", "quadrotor", "all")
+                                                         for v in PPO_VARIANTS}
+    for r in rows:
+        _finite(r, ["success_iqm", "success_iqm_low", "success_iqm_high"])
+        assert float(r["success_iqm_low"]) <= float(r["success_iqm"]) <= float(r["success_iqm_high"])
+        if r["task"] != "all":
+            _finite(r, ["return_mean", "return_std", "success_mean", "return_iqm"])
+    assert "| car | baseline | 1 |" in (quick / "figures" / "table1.md").read_text()
+
+
+def test_fig5_has_four_pairs_per_policy_iteration_and_sample_size(quick):
+    fields, rows = _rows(quick, "fig5")
+    assert fields == paper.FIG5_FIELDS
+    keys = {(r["policy"], r["iteration"], r["log2_n"], r["pair"]) for r in rows}
+    assert keys == {(p, str(i), str(x), pair) for p in ("trap", "goal") for i in (1, 2, 3) for x in (7, 8, 9, 10)
+                    for pair in paper.PAIRS}
+    for r in rows:
+        _finite(r, ["cosine", "train_goal_rate", "train_trap_rate", "n"])
+        assert -1.0 - 1e-9 <= float(r["cosine"]) <= 1.0 + 1e-9
+    # with every sample, an estimate is its own ground truth
+    full = [r for r in rows if r["log2_n"] == "10" and r["pair"] in ("mbb_est_vs_mbb_gt", "baseline_est_vs_baseline_gt")]
+    assert full and all(float(r["cosine"]) == pytest.approx(1.0, abs=1e-6) for r in full)
+    meta = json.loads((quick / "figures" / "fig5.json").read_text())
+    assert meta["chosen_runs"]["trap"]["run"] != meta["chosen_runs"]["goal"]["run"]
+
+
+def test_fig6_has_advantage_bins_and_a_variance_per_iteration(quick):
+    fields, rows = _rows(quick, "fig6")
+    assert fields == paper.FIG6_FIELDS
+    a = [r for r in rows if r["panel"] == "a"]
+    b = [r for r in rows if r["panel"] == "b"]
+    assert {r["series"] for r in a} == {r["series"] for r in b} == {"mbb", "baseline"}
+    for r in a:
+        _finite(r, ["min", "q25", "median", "q75", "max"])
+        assert float(r["min"]) <= float(r["q25"]) <= float(r["median"]) <= float(r["q75"]) <= float(r["max"])
+    assert sorted(int(r["x"]) for r in b if r["series"] == "mbb") == [0, 1, 2, 3]   # 4 QUICK iterations
+    assert all(float(r["value"]) > 0 for r in b)
+
+
+def test_rerun_training_recordings_exist_for_runs_with_replays(quick):
+    recordings = sorted((quick / "runs").glob("*/ppo-*/seed0/replay.rrd"))
+    assert len(recordings) >= 10
+
+
+def test_a_finished_target_reruns_without_training(quick, monkeypatch):
+    from mbb_suite.experiments import runner
+
+    monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
+    assert cli.main(["figure", "table1", "--quick", "--results", str(quick), "--workers", "1"]) == 0
+
+
+def test_another_budget_in_the_same_results_folder_is_refused(quick):
+    with pytest.raises(RuntimeError, match="holds a run with"):
+        paper.make_target("fig6", quick, paper.Budget(timesteps=1024, seeds=1), workers=1)
+
+
+def test_iqm_intervals_match_a_trimmed_mean_and_bracket_it():
+    rng = np.random.default_rng(0)
+    scores = {"a": rng.normal(size=(12, 1)), "b": rng.normal(loc=2.0, size=(12, 1))}
+    out = paper.iqm_intervals(scores, reps=500)
+    for k, (point, low, high) in out.items():
+        assert point == pytest.approx(stats.trim_mean(scores[k][:, 0], 0.25))
+        assert low < point < high
+    assert out["b"][1] > out["a"][2]   # separated by two standard deviations
+
+
+def test_cosine_curves_of_identical_advantages_coincide_and_converge():
+    rng = np.random.default_rng(1)
+    g = rng.normal(size=(64, 5)) + np.array([3.0, 0, 0, 0, 0])
+    curves = paper.cosine_curves({"mbb": g, "baseline": g.copy()}, minibatch=64)
+    by = {(r["pair"], r["log2_n"]): r["cosine"] for r in curves}
+    assert max(x for _, x in by) == 12          # 64 minibatches of 64 = 2^12 samples
+    for x in range(7, 13):
+        assert by[("mbb_est_vs_baseline_gt", x)] == pytest.approx(by[("baseline_est_vs_baseline_gt", x)])
+    assert by[("mbb_est_vs_mbb_gt", 12)] == pytest.approx(1.0)
+    assert by[("mbb_est_vs_mbb_gt", 7)] < by[("mbb_est_vs_mbb_gt", 11)]
+
+
+def test_choose_runs_picks_the_goal_and_the_trap_run(tmp_path):
+    from mbb_suite.experiments.sweep import load_sweep
+
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(f'name = "s"\ntasks = ["trap_goal"]\nalgos = ["ppo"]\nvariants = ["baseline", "vi-fixed"]\n'
+                          f'lams = [0.95]\nseeds = [0, 1]\nout = "{tmp_path}/runs"\n')
+    sweep = load_sweep(sweep_file)
+    rates = {("baseline", 0): (0.1, 0.8), ("baseline", 1): (0.2, 0.3), ("vi-fixed", 0): (0.7, 0.1),
+             ("vi-fixed", 1): (0.4, 0.0)}
+    for cfg in sweep.cells():
+        d = cfg.run_dir()
+        d.mkdir(parents=True)
+        goal, trap = rates[(cfg.variant, cfg.seed)]
+        d.joinpath("progress.csv").write_text("timesteps,success_rate,trap_rate\n"
+                                              f"1024,0.0,0.0\n2048,{goal},{trap}\n4096,0.9,0.9\n")
+    chosen = paper.choose_trap_and_goal_runs(sweep, iteration=2, n_steps=1024)
+    assert chosen["goal"]["run"].parts[-2:] == ("ppo-vi-fixed-lam0.95", "seed0") and chosen["goal"]["qualified"]
+    assert chosen["trap"]["run"].parts[-2:] == ("ppo-baseline-lam0.95", "seed0") and chosen["trap"]["qualified"]
+
+
+@pytest.mark.parametrize("name", [*paper.TARGETS, "figures"])
+def test_make_targets_call_the_figure_command(name, tmp_path):
+    out = subprocess.run(["make", "-n", "-C", str(ROOT), name, "QUICK=1", f"RESULTS={tmp_path}"],
+                         capture_output=True, text=True, check=True).stdout
+    targets = paper.TARGETS if name == "figures" else (name,)
+    for t in targets:
+        assert re.search(rf"mbb-suite figure {t} --results {re.escape(str(tmp_path))} +--quick", out), out
