@@ -484,8 +484,10 @@ def _bench_ppo(opts: Options) -> dict:
         models = {
             "plain SB3 PPO": sb3.PPO(hyper["policy"], env(), policy_kwargs=runner._policy_kwargs(hyper["policy_kwargs"]),
                                      seed=opts.seed, device="cpu", verbose=0, **plain_kwargs),
-            "MBB-PPO vi-fixed": runner.build_model(runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed),
-                                                   task, env()),
+            "MBB-PPO vi-fixed": runner.build_model(runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed,
+                                                                    ghost_critic=False), task, env()),
+            "MBB-PPO vi-fixed + ghost V^pi": runner.build_model(
+                runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed), task, env()),
             "ours baseline": runner.build_model(runner.RunConfig(task="car", variant="baseline", seed=opts.seed),
                                                 task, env()),
         }

@@ -59,6 +59,7 @@ class RunConfig:
     replay_every: int = 0                # Rerun: record evaluation episodes every N iterations (0: never)
     replay_episodes: int = 2
     gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
+    ghost_critic: bool = True            # PPO MBB variants: also fit a ghost V^pi (replays, fig5/fig6)
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
 
     @property
@@ -255,7 +256,7 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     if cfg.algo == "ppo":
         if vm is not None:   # no V^pi head; a ghost V^pi for replays and the gradient figures
             policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"]["pi"], vf=[])
-            policy_kwargs["ghost_critic"] = True
+            policy_kwargs["ghost_critic"] = cfg.ghost_critic
         policy_kwargs.update(optimizer_class=PerTensorClippedAdam,
                              optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
         return MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
