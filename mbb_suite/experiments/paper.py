@@ -413,7 +413,8 @@ def collect_samples(model, task, n: int, seed: int) -> dict[str, np.ndarray]:
     obs, _ = env.reset(seed=seed)
     start = True
     for t in range(n):
-        action, _ = model.predict(obs, deterministic=False)
+        with torch.no_grad():   # the unclipped sample, as PPO stores it: log pi is of this action
+            action = model.policy(torch.as_tensor(obs[None]))[0].numpy()[0]
         obs_buf[t], act_buf[t], starts[t] = obs, action, start
         obs, reward, done, _, info = env.step(np.clip(action, -1, 1))
         rew[t], start = reward, done
