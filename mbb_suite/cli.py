@@ -73,20 +73,21 @@ def _cmd_demo(args) -> int:
     greedy = viz.record_episodes("car", "vi-greedy", episodes=1, out=out / "car_vi_greedy.rrd", seed=args.seed)
     print(f"car VI-greedy episode: {greedy['events'][0]} after {greedy['steps'][0]} steps -> {greedy['path']}")
 
-    sweep = Sweep(name="demo", path=out, tasks=("car",), algos=("ppo",), variants=("baseline", "vi-fixed"),
+    task = args.task
+    sweep = Sweep(name="demo", path=out, tasks=(task,), algos=("ppo",), variants=("baseline", "vi-fixed"),
                   lams=(args.lam,), seeds=(args.seed,), timesteps=args.timesteps, out=str(out / "results"),
                   eval_every=max(1024, args.timesteps // 5), eval_episodes=2,
                   replay_every=max(1, args.timesteps // 1024 // 4), replay_episodes=1)
-    print(f"training PPO baseline and vi-fixed (lambda {args.lam:g}) on the car for {args.timesteps} steps each ...")
+    print(f"training PPO baseline and vi-fixed (lambda {args.lam:g}) on {task} for {args.timesteps} steps each ...")
     for status in run_sweep(sweep, workers=2):
         if status["status"] == "failed":
             print(f"error: {status['cell']}: {status['error']}")
             return 1
-    cells = {v: out / "results" / "car" / f"ppo-{v}-lam{args.lam:g}" for v in sweep.variants}
-    curve = curves.plot_cells(cells, out / "car_curve.png", title=f"car, λ = {args.lam:g}, {args.timesteps} steps, "
-                                                                  f"seed {args.seed}")
+    cells = {v: out / "results" / task / f"ppo-{v}-lam{args.lam:g}" for v in sweep.variants}
+    curve = curves.plot_cells(cells, out / f"{task}_curve.png", title=f"{task}, λ = {args.lam:g}, {args.timesteps} "
+                                                                      f"steps, seed {args.seed}")
     replay = replay_run(cells["vi-fixed"] / f"seed{args.seed}", episodes=2, seed=args.seed,
-                        out=out / "car_vi-fixed.rrd")
+                        out=out / f"{task}_vi-fixed.rrd")
     for variant, cell in cells.items():
         _, returns, _ = curves.load_cell(cell)
         print(f"{variant:9s} average return of the last 100 episodes: {returns[0, -1]:+.0f}   "
@@ -121,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=30720, help="steps per arm (default 30 iterations)")
     p.add_argument("--lam", type=float, default=0.95, help="GAE lambda of both arms")
+    p.add_argument("--task", default="car", choices=["car", "quadrotor", "trap_goal"],
+                   help="task of the training comparison (trap_goal shows VI-fixed learning faster in ~1 min)")
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite import mpc, vi
