@@ -83,7 +83,8 @@ def test_snapshots_replays_and_trap_columns(tmp_path):
     assert (first.num_timesteps, third.num_timesteps) == (256, 768)
     rows = _rows(run_dir)
     assert all(0.0 <= float(r["trap_rate"]) <= 1.0 for r in rows if r["trap_rate"] not in ("", "nan"))
-    assert sorted(p.name for p in (run_dir / "replay").iterdir()) == ["iter000.npz", "iter002.npz"]
+    # every 2 iterations, and the trained policy after the last one
+    assert sorted(p.name for p in (run_dir / "replay").iterdir()) == ["iter000.npz", "iter002.npz", "iter004.npz"]
 
     def entities(path):
         found, timelines = {}, set()
@@ -96,7 +97,7 @@ def test_snapshots_replays_and_trap_columns(tmp_path):
     found, timelines = entities(run_dir / "replay.rrd")
     assert {"/robot", "/rays", "/values/vm", "/values/vpi", "/advantage", "/iteration"} <= set(found)
     assert timelines == {"step", "iteration"}
-    assert found["/values/vm"] == found["/robot"] - 2   # 2 episodes: no value at their terminal frames
+    assert found["/values/vm"] == found["/robot"] - 3   # 3 episodes: no value at their terminal frames
 
     summary = replay_run(run_dir, episodes=1, seed=3)
     assert summary["series"] == ["advantage", "values/vm", "values/vpi"] and summary["model"].endswith("model.zip")

@@ -188,6 +188,12 @@ class _Progress(BaseCallback):
     def checkpoint(self) -> None:
         save_model(self.model, self.dir / "checkpoint.zip")
 
+    def _record(self, iteration: int) -> None:
+        from mbb_suite.viz.training import record_training_evaluation   # viz sits beside experiments
+
+        record_training_evaluation(self.model, self.task, self.dir, iteration, self.cfg.replay_episodes,
+                                   seed=20_000 + self.cfg.seed * 100)
+
     def _on_rollout_start(self) -> None:
         if self.cfg.algo != "ppo":
             return
@@ -198,13 +204,14 @@ class _Progress(BaseCallback):
                 path.parent.mkdir(exist_ok=True)
                 save_model(self.model, path)
         if self.cfg.replay_every and iteration % self.cfg.replay_every == 0:
-            from mbb_suite.viz.training import record_training_evaluation   # viz sits beside experiments
-
-            record_training_evaluation(self.model, self.task, self.dir, iteration, self.cfg.replay_episodes,
-                                       seed=20_000 + self.cfg.seed * 100)
+            self._record(iteration)
 
     def _on_training_end(self):
         self.bar.close()
+        if self.cfg.algo == "ppo" and self.cfg.replay_every:   # the trained policy closes the recording
+            iteration = self.model.num_timesteps // self.model.n_steps
+            if not (self.dir / "replay" / f"iter{iteration:03d}.npz").exists():
+                self._record(iteration)
 
 
 def save_model(model, path: Path) -> None:
