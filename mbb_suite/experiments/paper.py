@@ -147,12 +147,13 @@ def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colo
               "std": float(d), "seeds": len(seeds)} for s, m, d in zip(steps, mean, std)]
 
 
-def _finish(fig, out_dir: Path, name: str, budget: Budget, rows, fields, started: float, cells: list[str],
-            extra: dict | None = None) -> Path:
+def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,
+            cells: list[str], extra: dict | None = None) -> Path:
+    """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json."""
     from mbb_suite._io import write_text
     from mbb_suite.experiments.figures import save_figure
 
-    fig.suptitle(f"{fig._suptitle.get_text() if fig._suptitle else name} — {budget.label}", fontsize=9)
+    fig.suptitle(f"{title} — {budget.label}", fontsize=9)
     png = save_figure(fig, out_dir / f"{name}.png")
     _write_csv(out_dir / f"{name}.csv", fields, rows)
     meta = {"target": name, "budget": budget.label, "timesteps": budget.timesteps, "seeds": budget.seeds,
@@ -168,6 +169,7 @@ def _cells_of(sweeps) -> list[str]:
 # --- fig2 / table1 / fig4 / fig7: learning curves ------------------------------------------------
 
 def fig2(results: Path, budget: Budget, workers=None) -> Path:
+    """Return and success rate vs samples, PPO lambda = 1, every variant, car and quadrotor."""
     started = time.time()
     (sweep,) = run_sweeps("fig2", budget, results, workers)
     plt = _plt()
@@ -182,11 +184,12 @@ def fig2(results: Path, budget: Budget, workers=None) -> Path:
             ax.set(xlabel="training samples (x1000)", ylabel=f"{ylabel} (last 100 episodes)", title=f"{task}, λ = 1")
             ax.grid(alpha=0.3)
         axes[0, j].legend(fontsize=8)
-    fig.suptitle("Fig. 2: PPO with a model-based baseline vs the learned V^π")
-    return _finish(fig, results / "figures", "fig2", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]))
+    title = "Fig. 2: PPO with a model-based baseline vs the learned V^π"
+    return _finish(fig, title, results / "figures", "fig2", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]))
 
 
 def fig4(results: Path, budget: Budget, workers=None) -> Path:
+    """Return vs samples of MBB and the baseline with the TD(lambda) return, lambda = 0.95 and 0.85."""
     started = time.time()
     sweeps = run_sweeps("fig4", budget, results, workers)
     plt = _plt()
@@ -201,11 +204,12 @@ def fig4(results: Path, budget: Budget, workers=None) -> Path:
         ax.set(xlabel="training samples (x1000)", ylabel="average return (last 100 episodes)", title=task)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Fig. 4: MBB with the TD(λ) return")
-    return _finish(fig, results / "figures", "fig4", budget, rows, CURVE_FIELDS, started, _cells_of(sweeps))
+    title = "Fig. 4: MBB with the TD(λ) return"
+    return _finish(fig, title, results / "figures", "fig4", budget, rows, CURVE_FIELDS, started, _cells_of(sweeps))
 
 
 def fig7(results: Path, budget: Budget, workers=None) -> Path:
+    """Training return vs iterations (1K steps) of TD3 and MBB-TD3, car and quadrotor."""
     started = time.time()
     (sweep,) = run_sweeps("fig7", budget, results, workers)
     plt = _plt()
@@ -219,8 +223,8 @@ def fig7(results: Path, budget: Budget, workers=None) -> Path:
                title=f"{task}: TD3")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Fig. 7: TD3 vs MBB-TD3 (V^M target)")
-    return _finish(fig, results / "figures", "fig7", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]))
+    title = "Fig. 7: TD3 vs MBB-TD3 (V^M target)"
+    return _finish(fig, title, results / "figures", "fig7", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]))
 
 
 TABLE_FIELDS = ["task", "variant", "seeds", "return_mean", "return_std", "success_mean", "success_std",
@@ -251,6 +255,7 @@ def iqm_intervals(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0
 
 
 def table1(results: Path, budget: Budget, workers=None) -> Path:
+    """Final return and success per variant and task (fig2's runs): mean +- std, IQM [95 % CI]."""
     started = time.time()
     (sweep,) = run_sweeps("fig2", budget, results, workers)
     rows, success_by_variant = [], {}
@@ -288,8 +293,8 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
         ax.set_yticks(y, [r["variant"] for r in sub])
         ax.set(xlim=(-0.05, 1.05), xlabel="final success rate: IQM, 95 % CI", title=group)
         ax.grid(alpha=0.3, axis="x")
-    fig.suptitle("Table 1: final performance")
-    return _finish(fig, out_dir, "table1", budget, rows, TABLE_FIELDS, started, _cells_of([sweep]),
+    title = "Table 1: final performance"
+    return _finish(fig, title, out_dir, "table1", budget, rows, TABLE_FIELDS, started, _cells_of([sweep]),
                    {"markdown": str(out_dir / "table1.md")})
 
 
@@ -328,6 +333,7 @@ def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
 
 
 def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path:
+    """Trap-Goal goal and trap rates vs samples, and ``episodes`` trajectories of each arm's seed-0 policy."""
     from mbb_suite import task as task_lib
     from mbb_suite.experiments.figures import arena_axes, EVENT_COLOURS
 
@@ -362,8 +368,8 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path
                      fontsize=8)
     _write_csv(results / "figures" / "fig3_trajectories.csv", ["variant", "episode", "seed", "outcome", "steps",
                                                                "return"], trajectory_rows)
-    fig.suptitle("Fig. 3: Trap-Goal")
-    return _finish(fig, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
+    title = "Fig. 3: Trap-Goal"
+    return _finish(fig, title, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
                    {"trajectories": trajectory_rows})
 
 
@@ -467,6 +473,7 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
 
 
 def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None, minibatch: int = 64) -> Path:
+    """cos(EST, GT) of MBB and baseline gradient estimates on identical samples of fig3's snapshots."""
     from mbb_suite import task as task_lib, value
     from mbb_suite.experiments.runner import default_vm_path
     from mbb_suite.rl import MBBPPO
@@ -518,9 +525,9 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
             ax.grid(alpha=0.3)
         axes[i, 0].set_ylabel(f"{kind}-reaching policy: cosine similarity")
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle(f"Fig. 5: gradient estimates vs full-sample gradients, {samples} samples, λ = {lam:g}")
+    title = f"Fig. 5: gradient estimates vs full-sample gradients, {samples} samples, λ = {lam:g}"
     chosen_meta = {k: {**v, "run": str(v["run"])} for k, v in chosen.items()}
-    return _finish(fig, results / "figures", "fig5", budget, rows, FIG5_FIELDS, started, _cells_of([sweep]),
+    return _finish(fig, title, results / "figures", "fig5", budget, rows, FIG5_FIELDS, started, _cells_of([sweep]),
                    {"chosen_runs": chosen_meta, "samples": samples})
 
 
@@ -530,6 +537,7 @@ FIG6_FIELDS = ["panel", "series", "x", "min", "q25", "median", "q75", "max", "va
 
 
 def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, max_iterations: int = 150) -> Path:
+    """(a) raw advantages pooled per ``bin_iterations``; (b) gradient-covariance norm per iteration."""
     from mbb_suite.rl.gradients import read_probe_rows
 
     started = time.time()
@@ -574,8 +582,8 @@ def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, 
              title="(b) policy-gradient variance")
     ax_b.legend(fontsize=8)
     ax_b.grid(alpha=0.3)
-    fig.suptitle(f"Fig. 6: car VI-fixed λ = 1 ({cfg.run_dir()})")
-    return _finish(fig, results / "figures", "fig6", budget, rows, FIG6_FIELDS, started, _cells_of([sweep]))
+    title = f"Fig. 6: car VI-fixed λ = 1 ({cfg.run_dir()})"
+    return _finish(fig, title, results / "figures", "fig6", budget, rows, FIG6_FIELDS, started, _cells_of([sweep]))
 
 
 FIGURES = {"fig2": fig2, "table1": table1, "fig3": fig3, "fig4": fig4, "fig5": fig5, "fig6": fig6, "fig7": fig7}
