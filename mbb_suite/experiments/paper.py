@@ -119,13 +119,14 @@ def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> Path:
     return path
 
 
-def _plt():
+def _subplots(rows: int, cols: int, panel: tuple[float, float], **kwargs):
+    """A figure of ``rows x cols`` panels of ``panel`` inches each; ``axes`` is always 2-D."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    return plt
+    return plt.subplots(rows, cols, figsize=(panel[0] * cols, panel[1] * rows), dpi=110, squeeze=False, **kwargs)
 
 
 def _label(variant: str, lam: float | None = None) -> str:
@@ -172,8 +173,7 @@ def fig2(results: Path, budget: Budget, workers=None) -> Path:
     """Return and success rate vs samples, PPO lambda = 1, every variant, car and quadrotor."""
     started = time.time()
     (sweep,) = run_sweeps("fig2", budget, results, workers)
-    plt = _plt()
-    fig, axes = plt.subplots(2, len(sweep.tasks), figsize=(6 * len(sweep.tasks), 7.5), dpi=110, squeeze=False)
+    fig, axes = _subplots(2, len(sweep.tasks), (6, 3.75))
     rows: list[dict] = []
     for j, task in enumerate(sweep.tasks):
         for i, (column, ylabel) in enumerate((("mean_return", "average return"), ("success_rate", "success rate"))):
@@ -192,8 +192,7 @@ def fig4(results: Path, budget: Budget, workers=None) -> Path:
     """Return vs samples of MBB and the baseline with the TD(lambda) return, lambda = 0.95 and 0.85."""
     started = time.time()
     sweeps = run_sweeps("fig4", budget, results, workers)
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(sweeps), figsize=(6 * len(sweeps), 4.2), dpi=110, squeeze=False)
+    fig, axes = _subplots(1, len(sweeps), (6, 4.2))
     rows: list[dict] = []
     for ax, sweep in zip(axes[0], sweeps):
         (task,) = sweep.tasks
@@ -212,8 +211,7 @@ def fig7(results: Path, budget: Budget, workers=None) -> Path:
     """Training return vs iterations (1K steps) of TD3 and MBB-TD3, car and quadrotor."""
     started = time.time()
     (sweep,) = run_sweeps("fig7", budget, results, workers)
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(sweep.tasks), figsize=(6 * len(sweep.tasks), 4.2), dpi=110, squeeze=False)
+    fig, axes = _subplots(1, len(sweep.tasks), (6, 4.2))
     rows: list[dict] = []
     for ax, task in zip(axes[0], sweep.tasks):
         for variant in sweep.variants:
@@ -280,9 +278,8 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
                      "success_iqm_high": high})   # returns have no common scale across tasks: left empty
     out_dir = results / "figures"
     _markdown_table(out_dir / "table1.md", rows, budget)
-    plt = _plt()
     groups = [*sweep.tasks, "all"]
-    fig, axes = plt.subplots(1, len(groups), figsize=(4 * len(groups), 3.2), dpi=110, squeeze=False, sharey=True)
+    fig, axes = _subplots(1, len(groups), (4, 3.2), sharey=True)
     for ax, group in zip(axes[0], groups):
         sub = [r for r in rows if r["task"] == group]
         y = np.arange(len(sub))
@@ -342,9 +339,7 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path
     (task_name,) = sweep.tasks
     task = task_lib.load(task_name)
     (lam,) = sweep.lams
-    plt = _plt()
-    n = len(sweep.variants)
-    fig, axes = plt.subplots(1, 2 + n, figsize=(4.6 * (2 + n), 4.2), dpi=110)
+    fig, (axes,) = _subplots(1, 2 + len(sweep.variants), (4.6, 4.2))
     rows: list[dict] = []
     for ax, column, title in ((axes[0], "success_rate", "goal rate"), (axes[1], "trap_rate", "trap rate")):
         for variant in sweep.variants:
@@ -474,8 +469,8 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
 
 def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None, minibatch: int = 64) -> Path:
     """cos(EST, GT) of MBB and baseline gradient estimates on identical samples of fig3's snapshots."""
-    from mbb_suite import task as task_lib, value
-    from mbb_suite.experiments.runner import default_vm_path
+    from mbb_suite import task as task_lib
+    from mbb_suite.experiments.runner import model_vm
     from mbb_suite.rl import MBBPPO
     from mbb_suite.rl.gradients import minibatch_gradients, standardise
 
@@ -488,9 +483,7 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
     n_steps = (sweep.overrides.get("ppo") or {}).get("n_steps", 1024)
     iterations = sweep.snapshot_iterations
     chosen = choose_trap_and_goal_runs(sweep, max(iterations), n_steps)
-    plt = _plt()
-    fig, axes = plt.subplots(2, len(iterations), figsize=(4.2 * len(iterations), 7.2), dpi=110, squeeze=False,
-                             sharey=True)
+    fig, axes = _subplots(2, len(iterations), (4.2, 3.6), sharey=True)
     rows = []
     styles = {"mbb_est_vs_baseline_gt": ("#1f77b4", "-"), "baseline_est_vs_baseline_gt": ("#d62728", "-"),
               "mbb_est_vs_mbb_gt": ("#1f77b4", "--"), "baseline_est_vs_mbb_gt": ("#d62728", "--")}
@@ -498,7 +491,7 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
         run = chosen[kind]
         for j, iteration in enumerate(iterations):
             model = MBBPPO.load(run["run"] / "snapshots" / f"iter{iteration:03d}.zip", device="cpu")
-            vm = model.value_model or value.load(default_vm_path(task, "vi-fixed"), task=task, gamma=model.gamma)
+            vm = model_vm(model, task)
             data = collect_samples(model, task, samples, seed=40_000 + iteration)
             raw = {"mbb": advantages_on(data, vm, model.gamma, lam),
                    "baseline": advantages_on(data, model.v_pi, model.gamma, lam)}
@@ -554,8 +547,7 @@ def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, 
         with np.load(path) as z:
             for series in ("mbb", "baseline"):
                 pooled.setdefault(k, {"mbb": [], "baseline": []})[series].append(z[series])
-    plt = _plt()
-    fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(12, 4.4), dpi=110)
+    fig, ((ax_a, ax_b),) = _subplots(1, 2, (6, 4.4))
     rows = []
     bins = sorted(pooled)
     for offset, series, colour, name in ((-0.2, "mbb", "#1f77b4", "VI-fixed (V^M)"),

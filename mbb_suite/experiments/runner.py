@@ -96,6 +96,15 @@ def default_vm_path(task: task_lib.Task, variant: str, gamma: float = 0.998) -> 
     return data_dir("baselines") / f"vm_{source}_{task.name}{suffix}.pt"
 
 
+def model_vm(model, task: task_lib.Task):
+    """The V^M of a trained model: its own, else (a baseline run) the task's default VI V^M at the
+    model's gamma, for comparison; None when neither exists."""
+    if getattr(model, "value_model", None) is not None:
+        return model.value_model
+    path = default_vm_path(task, "vi-fixed", model.gamma)
+    return value.load(path, task=task, gamma=model.gamma) if path.exists() else None
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -235,10 +244,10 @@ def _truncate_progress(path: Path, timesteps: int) -> int:
 def check_cell(cfg: RunConfig) -> None:
     """A results folder holds one budget: reusing it with another one would mix runs silently."""
     run_dir, overrides = cfg.run_dir(), cfg.overrides
-    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(task_lib.load(cfg.task)))["n_timesteps"])
     path = run_dir / "config.json"
     if not path.exists():
         return
+    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(task_lib.load(cfg.task)))["n_timesteps"])
     old = json.loads(path.read_text())
     if old.get("total_timesteps") != total or old.get("run", {}).get("overrides", {}) != json.loads(
             json.dumps(overrides, default=str)):
@@ -315,7 +324,7 @@ def train(cfg: RunConfig) -> Path:
             raise ValueError("gradient_probe needs a PPO MBB variant (it compares V^M and ghost V^pi advantages)")
         from mbb_suite.rl.gradients import GradientProbe
 
-        model.batch_hooks = [GradientProbe(run_dir / "probe", task)]
+        model.batch_hooks = [GradientProbe(run_dir / "probe")]
     model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback, reset_num_timesteps=False)
     save_model(model, run_dir / "model.zip")
     write_text(run_dir / "DONE", f"{model.num_timesteps}\n")

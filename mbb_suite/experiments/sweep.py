@@ -126,12 +126,9 @@ def _run_cell(cfg_fields: dict) -> dict:
     torch.set_num_threads(1)
     cfg = RunConfig(**cfg_fields)
     try:
-        run_dir = cfg.run_dir()
-        runner.check_cell(cfg)
-        if (run_dir / "DONE").exists():
-            return {"cell": cfg.label, "status": "skipped"}
-        runner.train(cfg)
-        return {"cell": cfg.label, "status": "done"}
+        finished = (cfg.run_dir() / "DONE").exists()
+        runner.train(cfg)   # checks the budget, skips a finished cell
+        return {"cell": cfg.label, "status": "skipped" if finished else "done"}
     except Exception as exc:  # noqa: BLE001  (reported, not raised)
         return {"cell": cfg.label, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc()}

@@ -112,7 +112,7 @@ class GradientProbe:
 
     FIELDS = ["iteration", "sigma_mbb", "sigma_baseline"]
 
-    def __init__(self, directory: "str | Path", task=None, samples: int = 1024):
+    def __init__(self, directory: "str | Path", samples: int = 1024):
         self.dir, self.samples = Path(directory), samples
 
     def __call__(self, model) -> None:

@@ -158,10 +158,6 @@ class MBBPPO(PPO):
         super().__init__(policy, env, **kwargs)
         if value_model is not None:
             self._set_vm_trainable(False)
-        if self.ghost is not None:
-            self.ghost_optimizer = PerTensorClippedAdam(self.ghost.parameters(), lr=self.lr_schedule(1), eps=1e-5,
-                                                        max_grad_norm=0.5)
-            self._ghost_rng = np.random.default_rng(self.seed)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "batch_hooks", "ghost_optimizer", "_ghost_rng"]
@@ -191,9 +187,9 @@ class MBBPPO(PPO):
 
     def _train_ghost(self) -> None:
         """Ghost advantages on this batch, then fit the ghost to its TD(lambda) returns (PPO's epochs)."""
-        if not hasattr(self, "ghost_optimizer"):   # a loaded model: its optimiser is not saved
-            self.ghost_optimizer = PerTensorClippedAdam(self.ghost.parameters(), lr=self.lr_schedule(1), eps=1e-5,
-                                                        max_grad_norm=0.5)
+        if not hasattr(self, "ghost_optimizer"):   # built on first use (and again after a load: not saved)
+            settings = {"eps": 1e-5, "max_grad_norm": 0.5, **self.policy.optimizer_kwargs}
+            self.ghost_optimizer = PerTensorClippedAdam(self.ghost.parameters(), lr=self.lr_schedule(1), **settings)
             self._ghost_rng = np.random.default_rng(self.seed)
         buffer = self.rollout_buffer
         obs = torch.as_tensor(buffer.observations.reshape(-1, *self.observation_space.shape), device=self.device)

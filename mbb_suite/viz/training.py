@@ -39,21 +39,12 @@ class _Recorder:
         return self.model.predict(obs, deterministic=True)[0]
 
 
-def _default_vm(task: task_lib.Task, gamma: float):
-    from mbb_suite import value
-    from mbb_suite.experiments.runner import default_vm_path
-
-    path = default_vm_path(task, "vi-fixed", gamma)
-    return value.load(path, task=task, gamma=gamma) if path.exists() else None
-
-
-def _series(model, task: task_lib.Task, obs: np.ndarray, rewards: np.ndarray) -> dict[str, np.ndarray]:
+def _series(model, vm_module, obs: np.ndarray, rewards: np.ndarray) -> dict[str, np.ndarray]:
     from mbb_suite.rl.ppo import gae
 
     frames = len(rewards) + 1
     x = torch.as_tensor(obs)
     with torch.no_grad():
-        vm_module = getattr(model, "value_model", None) or _default_vm(task, model.gamma)
         vm = vm_module(x).numpy().ravel() if vm_module is not None else None
         v_pi = model.v_pi(x) if hasattr(model, "v_pi") else None
         v_pi = v_pi.numpy().ravel() if v_pi is not None else None
@@ -76,13 +67,16 @@ def _series(model, task: task_lib.Task, obs: np.ndarray, rewards: np.ndarray) ->
 def evaluation_episodes(model, task: task_lib.Task, episodes: int, seed: int, iteration: int | None = None
                         ) -> list[EpisodeRecord]:
     """``episodes`` deterministic episodes of ``model`` with V^M / V^pi / advantage series."""
+    from mbb_suite.experiments.runner import model_vm
+
+    vm_module = model_vm(model, task)
     env = envs.make(task)
     records = []
     try:
         for k in range(episodes):
             policy = _Recorder(model)
             ep = run_episode(env, policy, seed=seed + k, index=k)
-            ep.scalars = _series(model, task, np.stack(policy.obs), ep.rewards)
+            ep.scalars = _series(model, vm_module, np.stack(policy.obs), ep.rewards)
             ep.iteration = iteration
             records.append(ep)
     finally:
