@@ -28,6 +28,17 @@ def load_cell(cell_dir: "str | Path", column: str = "mean_return") -> tuple[np.n
     return runs[0][1][:n], np.stack([v[:n] for _, _, v in runs]), [name for name, _, _ in runs]
 
 
+def plot_band(ax, cell: "str | Path", column: str, label: str, colour=None, style: str = "-",
+              scale: float = 1000.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Draw one cell's mean +- std over seeds on ``ax`` (x in units of ``scale`` steps);
+    returns ``(timesteps, mean, std, seeds)``. ``label`` gets the seed count appended."""
+    steps, values, seeds = load_cell(cell, column)
+    mean, std = values.mean(axis=0), values.std(axis=0)
+    ax.plot(steps / scale, mean, style, color=colour, label=f"{label} ({len(seeds)} seeds)")
+    ax.fill_between(steps / scale, mean - std, mean + std, color=colour, alpha=0.2)
+    return steps, mean, std, len(seeds)
+
+
 def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = "mean_return",
                title: str = "", ylabel: str = "average return (last 100 episodes)") -> Path:
     """Plot mean +- std bands of ``column`` for labelled cells and write ``out`` (PNG) and ``out.csv``."""
@@ -43,11 +54,8 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     table = []
     for label, cell in cells.items():
-        steps, values, seeds = load_cell(cell, column)
-        mean, std = values.mean(axis=0), values.std(axis=0)
-        ax.plot(steps / 1000, mean, label=f"{label} ({len(seeds)} seeds)")
-        ax.fill_between(steps / 1000, mean - std, mean + std, alpha=0.2)
-        table += [(label, int(s), float(m), float(d), len(seeds)) for s, m, d in zip(steps, mean, std)]
+        steps, mean, std, n = plot_band(ax, cell, column, label)
+        table += [(label, int(s), float(m), float(d), n) for s, m, d in zip(steps, mean, std)]
     ax.set_xlabel("training samples (x1000)")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

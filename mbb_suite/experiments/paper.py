@@ -136,16 +136,13 @@ def _label(variant: str, lam: float | None = None) -> str:
 CURVE_FIELDS = ["task", "series", "metric", "timesteps", "mean", "std", "seeds"]
 
 
-def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-",
-           scale: float = 1000.0) -> None:
-    from mbb_suite.experiments.curves import load_cell
+def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-") -> None:
+    """Plot a cell's band (``curves.plot_band``) and add its numbers to ``rows`` (CURVE_FIELDS)."""
+    from mbb_suite.experiments.curves import plot_band
 
-    steps, values, seeds = load_cell(cell, column)
-    mean, std = values.mean(axis=0), values.std(axis=0)
-    ax.plot(steps / scale, mean, style, color=colour, label=f"{series} ({len(seeds)})")
-    ax.fill_between(steps / scale, mean - std, mean + std, color=colour, alpha=0.18)
+    steps, mean, std, n = plot_band(ax, cell, column, series, colour, style)
     rows += [{"task": task, "series": series, "metric": column, "timesteps": int(s), "mean": float(m),
-              "std": float(d), "seeds": len(seeds)} for s, m, d in zip(steps, mean, std)]
+              "std": float(d), "seeds": n} for s, m, d in zip(steps, mean, std)]
 
 
 def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,
