@@ -6,7 +6,7 @@
   Collision bits (shared with mbb_suite.scene):
     floor      contype=0 conaffinity=1   touched by wheels and casters only
     hazards    contype=0 conaffinity=2   walls and obstacles, touched by the chassis only
-  so every contact of the `chassis` geom is a collision event, and the `hazard` sensor counts them.
+  so every contact of the `chassis` geom (a sphere, see below) is a collision event, and the `hazard` sensor counts them.
   Geom groups: 0 arena (seen by the range rays), 1 markers, 2 robot (never seen by the rays).
 -->
 <mujoco model="car">
@@ -30,8 +30,14 @@
            car rests on its two wheels, the casters (3 mm clear of the floor) only catch it when it
            pitches, and wheel torque reactions do not make it hop. -->
       <inertial pos="0 0 0.03" mass="2.0" diaginertia="0.3 0.3 0.04"/>
-      <geom name="chassis" type="cylinder" size="0.177 0.04" pos="0 0 0.09" material="robot"
-            contype="2" conaffinity="0" group="2"/>
+      <geom name="shell" type="cylinder" size="0.177 0.04" pos="0 0 0.09" material="robot"
+            contype="0" conaffinity="0" group="2" mass="0"/>
+      <!-- The chassis collides as a sphere of the footprint radius at the shell's mid-height: walls and
+           cubes are vertical prisms spanning that height, so it touches them exactly where the
+           cylinder would, and MuJoCo's sphere-box collider is analytic (cylinder-box goes through the
+           general convex solver, which cost a third of every physics step). Group 3: not drawn. -->
+      <geom name="chassis" type="sphere" size="0.177" pos="0 0 0.09" contype="2" conaffinity="0" group="3"
+            mass="0"/>
       <geom name="heading" type="box" size="0.09 0.02 0.005" pos="0.08 0 0.135" contype="0" conaffinity="0"
             rgba="1 1 1 1" group="2" mass="0"/>
       <geom name="caster_front" class="caster" pos="0.13 0 0.023"/>

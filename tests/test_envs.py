@@ -213,6 +213,25 @@ def test_collision_comes_from_mujoco_contact():
     assert info["event"] == "collision" and abs(gap) < 0.03
 
 
+@pytest.mark.parametrize("theta", [0.0, 0.7, 2.5])
+def test_car_collides_exactly_at_its_footprint_radius(theta):
+    """Whatever the heading, the chassis touches a hazard when the footprint disc (the task's radius)
+    does: 1 mm clear of a cube face, a cube corner or a wall is free, 1 mm into it is a collision."""
+    env = envs.make("car")
+    r, (lo, hi) = env.task.params["radius"], (env.task.obstacles[0].low, env.task.obstacles[0].high)
+    wall = env.task.arena_low[0]
+    diagonal = np.array([-1.0, -1.0]) / np.sqrt(2.0)
+    for clearance in (0.001, -0.001):
+        d = r + clearance
+        for xy in ([lo[0] - d, 0.5 * (lo[1] + hi[1])], lo + d * diagonal, [wall + d, 0.0]):
+            state = [*xy, theta]
+            if clearance > 0:
+                env.reset(options={"state": state})
+            else:
+                with pytest.raises(ValueError, match="collision"):
+                    env.reset(options={"state": state})
+
+
 # --- bad input ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("action", [[np.nan, 0.0], [0.0, np.inf], [0.0, 0.0, 0.0], [[0.0, 0.0]], 0.0])
@@ -300,3 +319,10 @@ def test_noise_is_seeded_and_optional(tmp_path):
     np.testing.assert_array_equal(noisy_a, noisy_b)
     diff = noisy_a[3:] - clean[3:]
     assert 0.005 < np.abs(diff).mean() < 0.2
+
+
+def test_car_arena_lower_than_the_chassis_raises(tmp_path):
+    path = tmp_path / "flat.toml"
+    path.write_text((TASKS / "car.toml").read_text().replace("height = 0.8 ", "height = 0.05 "))
+    with pytest.raises(ValueError, match="arena.height = 0.05 m is below the car's chassis"):
+        envs.make(str(path))

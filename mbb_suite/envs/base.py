@@ -74,6 +74,8 @@ class MBBEnv(gym.Env):
         self._in_goal, self._in_trap = _region_test(self.task.goal), _region_test(self.task.trap)
         self._tilt = math.inf if self.task.tilt_angle is None else float(self.task.tilt_angle)
         self._ray_vec = np.zeros(3 * n_rays)
+        self._ray_fan_matrix = self._ray_fan()
+        self._cos_sin = np.zeros(2)
         self._ray_geom = np.zeros(n_rays, dtype=np.int32)
         self._ray_dist = np.zeros(n_rays)
         self._n_rays = n_rays
@@ -89,7 +91,11 @@ class MBBEnv(gym.Env):
     def get_state(self) -> np.ndarray: raise NotImplementedError
     def _write_state(self, state: np.ndarray) -> None: raise NotImplementedError
     def _set_controls(self, first: float, second: float) -> None: raise NotImplementedError
-    def _ray_directions(self, state: np.ndarray, out: np.ndarray) -> None: raise NotImplementedError
+
+    def _ray_fan(self) -> np.ndarray:
+        """The fixed fan as a ``(3 * n_rays, 2)`` matrix ``F``: at state angle ``a`` (car heading,
+        quadrotor pitch) the flattened ray directions are ``F @ (cos a, sin a)``."""
+        raise NotImplementedError
 
     # --- gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -186,8 +192,14 @@ class MBBEnv(gym.Env):
         mujoco.mj_multiRay(self.model, self.data, self.data.site_xpos[self._lidar_site], self._ray_vec,
                            scene.RAY_GROUPS, 1, -1, self._ray_geom, self._ray_dist, None, self._n_rays,
                            self.task.max_range)
-        self._ray_dist[self._ray_geom < 0] = self.task.max_range   # nothing within range
+        np.copyto(self._ray_dist, self.task.max_range, where=self._ray_geom < 0)   # nothing within range
         return self._ray_dist
+
+    def _ray_directions(self, state: np.ndarray, out: np.ndarray) -> None:
+        # One matrix-vector product into the buffer (this runs every step).
+        angle = state[self._angle_index]
+        self._cos_sin[0], self._cos_sin[1] = math.cos(angle), math.sin(angle)
+        np.dot(self._ray_fan_matrix, self._cos_sin, out=out)
 
     def ray_directions(self, state: np.ndarray | None = None) -> np.ndarray:
         """Unit directions ``(n_rays, 3)`` of the rays at ``state`` (default: the current state)."""
@@ -205,7 +217,7 @@ class MBBEnv(gym.Env):
         if self.task.noise_std > 0:
             # Noisy ranges stay physical: clipped to [0, max_range].
             rays = np.clip(rays + self.np_random.normal(0.0, self.task.noise_std, rays.shape), 0.0, self.task.max_range)
-        return np.concatenate((state, rays)).astype(np.float32)
+        return np.concatenate((state, rays), dtype=np.float32)
 
     def _info(self, state: np.ndarray, event: str) -> dict[str, Any]:
         return {"state": state, "event": event, "is_success": event == "goal"}

@@ -65,7 +65,6 @@ class CarEnv(MBBEnv):
         super().__init__(task, render_mode, width, height)
         p = self.task.params
         self._half_track, self._wheel_radius = 0.5 * p["track_width"], p["wheel_radius"]
-        self._cos_rays, self._sin_rays = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
 
     def _state_low(self):
         return np.array([*self.task.arena_low, -np.pi])
@@ -88,9 +87,11 @@ class CarEnv(MBBEnv):
         self.data.ctrl[0] = (v - spin) / self._wheel_radius   # left wheel
         self.data.ctrl[1] = (v + spin) / self._wheel_radius   # right wheel
 
-    def _ray_directions(self, state, out):
-        # Horizontal fan about the heading (a 2-D laser scan, whatever small roll/pitch the chassis has).
-        # Angle addition with the fixed fan: cos/sin of the heading once, not of 8 angles.
-        c, s = math.cos(state[2]), math.sin(state[2])
-        out[0::3] = c * self._cos_rays - s * self._sin_rays
-        out[1::3] = s * self._cos_rays + c * self._sin_rays
+    def _ray_fan(self):
+        # Horizontal fan about the heading (a 2-D laser scan, whatever small roll/pitch the chassis has):
+        # direction i = (cos(a + angle_i), sin(a + angle_i), 0), expanded by angle addition.
+        c, s = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
+        fan = np.zeros((len(c), 3, 2))
+        fan[:, 0] = np.stack([c, -s], axis=1)
+        fan[:, 1] = np.stack([s, c], axis=1)
+        return fan.reshape(-1, 2)

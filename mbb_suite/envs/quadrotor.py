@@ -65,10 +65,6 @@ class QuadrotorEnv(MBBEnv):
     robot_name = "quadrotor"
     default_task = "quadrotor"
 
-    def __init__(self, task=None, render_mode=None, width=480, height=480):
-        super().__init__(task, render_mode, width, height)
-        self._cos_rays, self._sin_rays = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
-
     def _state_low(self):
         return np.array([self.task.arena_low[0], -np.inf, self.task.arena_low[1], -np.inf, -np.pi, -np.inf])
 
@@ -91,11 +87,14 @@ class QuadrotorEnv(MBBEnv):
         ctrl = self.data.ctrl
         ctrl[0], ctrl[1] = thrust1, thrust2
 
-    def _ray_directions(self, state, out):
-        # Fan in the body x-z plane centred on body +z: world direction (sin, 0, cos) of phi + angle.
-        c, s = math.cos(state[4]), math.sin(state[4])
-        out[0::3] = s * self._cos_rays + c * self._sin_rays
-        out[2::3] = c * self._cos_rays - s * self._sin_rays
+    def _ray_fan(self):
+        # Fan in the body x-z plane centred on body +z: direction i = (sin(phi + angle_i), 0,
+        # cos(phi + angle_i)), expanded by angle addition.
+        c, s = np.cos(self.task.ray_angles), np.sin(self.task.ray_angles)
+        fan = np.zeros((len(c), 3, 2))
+        fan[:, 0] = np.stack([s, c], axis=1)
+        fan[:, 2] = np.stack([c, -s], axis=1)
+        return fan.reshape(-1, 2)
 
 
 class TrapGoalEnv(QuadrotorEnv):

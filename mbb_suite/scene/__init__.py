@@ -126,7 +126,13 @@ def _add_camera_and_light(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
 def _apply_robot_params(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
     p = task.params
     if task.robot.name == "car":
-        spec.geom("chassis").size[0] = p["radius"]
+        chassis = spec.geom("chassis")
+        chassis.size[0] = p["radius"]
+        spec.geom("shell").size[0] = p["radius"]
+        if task.height < chassis.pos[2]:
+            # The collision sphere stands for the footprint disc only where hazards span its centre.
+            raise ValueError(f"{task.path}: arena.height = {task.height} m is below the car's chassis "
+                             f"(centre at {chassis.pos[2]} m); walls and cubes must reach it")
         for side, sign in (("left", 1.0), ("right", -1.0)):
             body = spec.body(f"{side}_wheel")
             body.pos = [0.0, sign * 0.5 * p["track_width"], p["wheel_radius"]]
