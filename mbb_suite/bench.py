@@ -6,7 +6,8 @@ A registry of named benchmarks. Each is a function ``fn(opts) -> dict`` register
 missed target prints ``MISS`` but never fails the process (the exit status is non-zero only when a
 benchmark itself crashes or an unknown name is asked for).
 
-Benchmarks: ``env`` (env steps/s), ``vi`` (value-iteration solve times; ``--vi-quick`` only the car
+Benchmarks: ``env`` (env steps/s), ``car-physics-step`` (the car at coarser MuJoCo steps: speed
+against HalfCheetah-v5 and drift from the default step), ``vi`` (value-iteration solve times; ``--vi-quick`` only the car
 default grid, ``--vi-no-quadrotor`` skips the 6-D solve) and ``ppo`` (seconds per 1K car env steps of
 MBB-PPO vs plain SB3 PPO vs our baseline arm, one torch thread; ``--ppo-iters`` iterations per repeat).
 ``vi`` and ``ppo`` time whole solves / PPO iterations (interleaved repeats, best-of) instead of
@@ -351,6 +352,100 @@ def _bench_env(opts: Options) -> dict:
         print(warning)
     for env in keep + ([cheetah] if cheetah is not None else []):
         env.close()
+    return result
+
+
+# --- car physics step ------------------------------------------------------------------------------
+
+CAR_PHYSICS_STEPS = (0.0025, 0.005, 0.01, 0.025, 0.05)   # s; the task's default is the first
+
+
+def _car_with_physics_step(timestep: float, directory: str):
+    """The car env with ``[timing] physics_timestep`` replaced (a copy of ``tasks/car.toml``)."""
+    import pathlib
+    import re
+
+    from mbb_suite import envs
+    from mbb_suite.paths import TASKS
+
+    text, n = re.subn(r"(?m)^physics_timestep = \S+", f"physics_timestep = {timestep!r}",
+                      (TASKS / "car.toml").read_text())
+    if n != 1:
+        raise RuntimeError("tasks/car.toml: expected one 'physics_timestep = ...' line")
+    path = pathlib.Path(directory) / f"car_{timestep:g}.toml"
+    path.write_text(text)
+    return envs.make(str(path))
+
+
+def _car_open_loop(env, seed: int, n_sequences: int = 16, seconds: float = 1.5):
+    """Final (x, y) of piecewise-constant random command sequences from fixed starts, and the largest
+    chassis height change (hopping / sinking into the floor) seen on the way."""
+    rng = np.random.default_rng(seed)
+    starts = ([-3.5, -3.5, 0.8], [-1.0, -1.0, 0.0], [-3.0, 3.0, -1.0], [3.0, -3.0, 2.0])
+    steps = round(seconds / env.task.dt)
+    finals, hop = [], 0.0
+    for k in range(n_sequences):
+        commands = np.repeat(rng.uniform(-1, 1, (6, 2)), -(-steps // 6), axis=0)[:steps]
+        env.reset(options={"state": starts[k % len(starts)]})
+        z0 = float(env.data.qpos[2])
+        for a in commands:
+            _, _, terminated, _, info = env.step(a)
+            hop = max(hop, abs(float(env.data.qpos[2]) - z0))
+            if terminated:
+                break
+        finals.append(None if terminated else info["state"][:2].copy())
+    return finals, hop
+
+
+@benchmark("car-physics-step", "what the car-vs-HalfCheetah target would cost: steps/s and fidelity "
+                               "at coarser physics steps")
+def _bench_car_physics_step(opts: Options) -> dict:
+    """The car env (unwrapped) at coarser MuJoCo steps, against HalfCheetah-v5 in the same run, with
+    how far its open-loop trajectories move from the default 2.5 ms step."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cars = {ts: _car_with_physics_step(ts, tmp) for ts in CAR_PHYSICS_STEPS}
+    loops = [_env_loop(f"car@{ts:g}", env, opts.seed) for ts, env in cars.items()]
+    cheetah, cheetah_note = _make_half_cheetah()
+    if cheetah is not None:
+        loops.append(_env_loop("HalfCheetah-v5/gym.make", cheetah, opts.seed))
+    rates = measure(loops, opts)
+    cheetah_rate = rates["HalfCheetah-v5/gym.make"]["best"] if cheetah is not None else None
+
+    reference, _ = _car_open_loop(cars[CAR_PHYSICS_STEPS[0]], opts.seed)
+    result: dict[str, Any] = {"timing": rates, "half_cheetah_steps_per_s": cheetah_rate,
+                              "half_cheetah_note": cheetah_note, "steps": {}}
+    rows = []
+    for ts, env in cars.items():
+        finals, hop = _car_open_loop(env, opts.seed)
+        errors = [float(np.linalg.norm(f - r)) for f, r in zip(finals, reference) if f is not None and r is not None]
+        rate = rates[f"car@{ts:g}"]["best"]
+        r = {"physics_timestep": ts, "frame_skip": env._frame_skip, "steps_per_s": rate,
+             "over_half_cheetah": rate / cheetah_rate if cheetah_rate else None,
+             "mean_drift_m": float(np.mean(errors)), "max_drift_m": float(np.max(errors)),
+             "sequences": len(errors), "max_height_change_mm": 1e3 * hop}
+        result["steps"][f"{ts:g}"] = r
+        rows.append([f"{1e3 * ts:g}", str(r["frame_skip"]), _fmt_rate(rate),
+                     f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a",
+                     f"{r['mean_drift_m']:.3f}", f"{r['max_drift_m']:.3f}", str(len(errors)),
+                     f"{r['max_height_change_mm']:.1f}"])
+    for env in cars.values():
+        env.close()
+    if cheetah is not None:
+        cheetah.close()
+    print(f"car env (unwrapped) at coarser MuJoCo steps, best of {opts.repeats} x ~{opts.seconds:g} s; drift = "
+          f"|final (x, y) - the {1e3 * CAR_PHYSICS_STEPS[0]:g} ms run's| after 1.5 s of the same random "
+          f"piecewise-constant commands (over the n of 16 sequences that stay collision-free in both); height change "
+          f"= largest |chassis z - z at rest| (hopping, sinking into the floor)")
+    print(_table(["step_ms", "fskip", "steps/s", f"vs_cheetah(>={ENV_TARGET_CHEETAH_RATIO:g})", "mean_drift_m",
+                  "max_drift_m", "n", "height_mm"], rows))
+    if cheetah_note:
+        print(f"note: {cheetah_note}")
+    warning = busy_warning(rates)
+    result["busy_warning"] = warning
+    if warning:
+        print(warning)
     return result
 
 
