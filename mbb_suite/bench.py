@@ -256,6 +256,15 @@ class _MissingModule(types.ModuleType):
         raise ImportError(f"{self.__name__} is not installed (stubbed by mbb_suite.bench; only {attr!r} was asked for)")
 
 
+def _report_notes(result: dict, rates: dict, cheetah_note: str) -> None:
+    """Print the HalfCheetah note and the busy-machine warning; keep the warning in ``result``."""
+    if cheetah_note:
+        print(f"note: {cheetah_note}")
+    result["busy_warning"] = busy_warning(rates)
+    if result["busy_warning"]:
+        print(result["busy_warning"])
+
+
 def _make_half_cheetah():
     """``(env, note)``: ``gym.make("HalfCheetah-v5")``, or ``(None, why)`` when it cannot be built.
 
@@ -344,12 +353,7 @@ def _bench_env(opts: Options) -> dict:
     print("physics/s = frame_skip x mj_step + 1 mj_multiRay (8 rays) on the env's own model "
           "(HalfCheetah: 5 x mj_step + mj_rnePostConstraint); overhead_us = 1/gym.make - 1/physics; "
           "vs_cheetah = gym.make steps/s over HalfCheetah-v5's")
-    if cheetah_note:
-        print(f"note: {cheetah_note}")
-    warning = busy_warning(rates)
-    result["busy_warning"] = warning
-    if warning:
-        print(warning)
+    _report_notes(result, rates, cheetah_note)
     for env in keep + ([cheetah] if cheetah is not None else []):
         env.close()
     return result
@@ -440,12 +444,7 @@ def _bench_car_physics_step(opts: Options) -> dict:
           f"= largest |chassis z - z at rest| (hopping, sinking into the floor)")
     print(_table(["step_ms", "fskip", "steps/s", f"vs_cheetah(>={ENV_TARGET_CHEETAH_RATIO:g})", "mean_drift_m",
                   "max_drift_m", "n", "height_mm"], rows))
-    if cheetah_note:
-        print(f"note: {cheetah_note}")
-    warning = busy_warning(rates)
-    result["busy_warning"] = warning
-    if warning:
-        print(warning)
+    _report_notes(result, rates, cheetah_note)
     return result
 
 
