@@ -94,3 +94,27 @@ def test_rendered_observations_match_the_env():
         if i in kept:
             expected, _ = env.reset(options={"state": states[i]})
             np.testing.assert_array_equal(obs[list(kept).index(i)], expected)
+
+
+class _Scaled(value.ValueFunction):
+    """``scale * base + offset``: a candidate whose ordering of states is known exactly."""
+
+    def __init__(self, base, scale, offset=0.0):
+        super().__init__()
+        self.base, self.scale, self.offset, self.metadata = base, scale, offset, {}
+
+    def forward(self, obs):
+        return self.scale * self.base(obs) + self.offset
+
+
+def test_successor_ranking_sees_order_not_scale():
+    grid = value.load(VI_CAR, task="car", gamma=0.998)
+    task = task_lib.load("car")
+    states = value.sample_free_states(task, np.array([-3.0, -3.0, -np.pi]), np.array([3.0, 3.0, np.pi]), 6, seed=0)
+    same = value.successor_ranking(_Scaled(grid, 3.0, offset=-50.0), grid, task, states, action_levels=3, steps=3)
+    assert same["spearman_median"] == pytest.approx(1.0) and same["best_action_agreement"] == 1.0
+    assert same["spread_ratio"] == pytest.approx(3.0, rel=1e-4) and same["states"] == 6
+    flipped = value.successor_ranking(_Scaled(grid, -1.0), grid, task, states, action_levels=3, steps=3)
+    assert flipped["spearman_median"] == pytest.approx(-1.0) and flipped["best_action_agreement"] == 0.0
+    with pytest.raises(ValueError, match="action_levels"):
+        value.successor_ranking(grid, grid, task, states, action_levels=1)

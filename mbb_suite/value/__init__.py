@@ -29,7 +29,7 @@ from mbb_suite._io import atomic_path
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
 __all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "save_mlp", "check_metadata",
-           "sample_free_states", "render_observations"]
+           "sample_free_states", "render_observations", "successor_ranking"]
 
 
 class ValueFunction(torch.nn.Module):
@@ -154,3 +154,52 @@ def render_observations(task, states: np.ndarray, progress: bool = True) -> tupl
         obs.append(o)
         kept.append(i)
     return np.array(obs, dtype=np.float32).reshape(-1, env.task.obs_dim), np.array(kept, dtype=int)
+
+
+# --- local quality: does V^M order nearby states like its reference? ------------------------------
+
+def successor_ranking(candidate: ValueFunction, reference: ValueFunction, task, states: np.ndarray, *,
+                      action_levels: int = 5, steps: int = 4) -> dict[str, float]:
+    """How well ``candidate`` orders the successors of a state the way ``reference`` does.
+
+    PPO with lambda < 1 follows the differences gamma V^M(s') - V^M(s) between neighbouring states, which
+    a global R^2 does not measure. From each state (the robot at rest there), every action of an
+    ``action_levels`` x ``action_levels`` grid over Box(-1, 1) is held for ``steps`` env steps in MuJoCo;
+    both value functions score the resulting observations. Returns the median and mean Spearman rank
+    correlation over states (states whose reference values are all equal are skipped), how often both
+    pick the same best action, the ratio of their spreads across actions (candidate / reference) and
+    the number of states used. 1, 1, ~1 is a candidate that guides like its reference; ~0 is noise.
+    """
+    from scipy.stats import spearmanr
+
+    from mbb_suite import envs
+
+    if action_levels < 2 or steps < 1:
+        raise ValueError(f"action_levels must be >= 2 and steps >= 1, got {action_levels} and {steps}")
+    env = envs.make(task)
+    levels = np.linspace(-1.0, 1.0, action_levels)
+    actions = np.stack(np.meshgrid(levels, levels, indexing="ij"), axis=-1).reshape(-1, 2)
+    rhos, same_best, spread_c, spread_r = [], [], [], []
+    for state in np.asarray(states, dtype=float):
+        successors = []
+        for a in actions:
+            obs, _ = env.reset(options={"state": state})
+            for _ in range(steps):
+                obs, _, terminated, _, _ = env.step(a)
+                if terminated:
+                    break
+            successors.append(obs)
+        successors = np.array(successors)
+        c, r = candidate.predict(successors), reference.predict(successors)
+        if np.ptp(r) == 0:
+            continue
+        rhos.append(spearmanr(c, r).statistic)
+        same_best.append(int(np.argmax(c) == np.argmax(r)))
+        spread_c.append(c.std())
+        spread_r.append(r.std())
+    env.close()
+    if not rhos:
+        raise ValueError("the reference gives every successor the same value at every state; nothing to rank")
+    return {"spearman_median": float(np.median(rhos)), "spearman_mean": float(np.mean(rhos)),
+            "best_action_agreement": float(np.mean(same_best)),
+            "spread_ratio": float(np.mean(spread_c) / np.mean(spread_r)), "states": len(rhos)}
