@@ -194,3 +194,12 @@ def test_make_targets_call_the_figure_command(name, tmp_path):
     targets = paper.TARGETS if name == "figures" else (name,)
     for t in targets:
         assert re.search(rf"mbb-suite figure {t} --results {re.escape(str(tmp_path))} +--quick", out), out
+
+
+def test_budget_label_counts_the_seeds_a_target_used():
+    from mbb_suite.experiments.paper import Budget
+
+    assert Budget().label_for(1) == "budget: 300K steps (paper) x 1 seed"      # fig6: one run, as in the paper
+    assert Budget(timesteps=307200).label_for(5) == "budget: 307K steps x 5 seeds"
+    assert Budget(seeds=3).label_for(5) == "budget: 300K steps (paper) x 3 seeds"
+    assert Budget(quick=True).label_for(1).startswith("QUICK")

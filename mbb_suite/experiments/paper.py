@@ -58,10 +58,16 @@ class Budget:
 
     @property
     def label(self) -> str:
+        return self.label_for(None)
+
+    def label_for(self, seeds_run: int | None) -> str:
+        """The budget in words; ``seeds_run`` (the seeds a target actually used) replaces the default
+        count, which is the sweep files' (5 for the paper's curves, 1 for fig6)."""
         if self.quick:
             return "QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result"
         steps = f"{self.timesteps // 1000}K steps" if self.timesteps else "300K steps (paper)"
-        seeds = f"{self.seeds} seeds" if self.seeds else "5 seeds (paper)"
+        n = self.seeds or seeds_run
+        seeds = f"{n} seed{'' if n == 1 else 's'}" if n else "the sweep files' seeds (paper)"
         return f"budget: {steps} x {seeds}"
 
     def apply(self, sweep):
@@ -151,10 +157,12 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
     from mbb_suite._io import write_text
     from mbb_suite.experiments.figures import save_figure
 
-    fig.suptitle(f"{title} — {budget.label}", fontsize=9)
+    seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
+    label = budget.label_for(seeds_run)
+    fig.suptitle(f"{title} — {label}", fontsize=9)
     png = save_figure(fig, out_dir / f"{name}.png")
     _write_csv(out_dir / f"{name}.csv", fields, rows)
-    meta = {"target": name, "budget": budget.label, "timesteps": budget.timesteps, "seeds": budget.seeds,
+    meta = {"target": name, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
             "quick": budget.quick, "cells": cells, "wall_s": round(time.time() - started, 1), **(extra or {})}
     write_text(out_dir / f"{name}.json", json.dumps(meta, indent=2))
     return png
