@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,8 @@ import numpy as np
 
 from mbb_suite.paths import TASKS
 
-__all__ = ["Task", "TaskError", "Region", "Box", "RobotSpec", "ROBOTS", "load", "available", "wrap_angle"]
+__all__ = ["Task", "TaskError", "Region", "Box", "Collision", "Model", "RobotSpec", "ROBOTS", "load", "loads",
+           "available", "wrap_angle", "parse_override", "apply_overrides"]
 
 
 SOLVER_SECTIONS = ("vi", "mpc")   # tables owned (and validated) by mbb_suite.vi and mbb_suite.mpc
@@ -47,6 +48,8 @@ class RobotSpec:
     angle_index: int                  # index of the heading / pitch angle
     parameters: tuple[str, ...]
     plane: str                        # world axes of the plane of motion: "xy" or "xz"
+    options: tuple[tuple[str, Any], ...] = ()   # optional [robot] keys of the full system and their defaults
+    model_parameters: tuple[str, ...] = ()      # parameters of the reduced model ([model], default [robot])
 
     @property
     def state_dim(self) -> int:
@@ -54,7 +57,10 @@ class RobotSpec:
 
 
 ROBOTS: dict[str, RobotSpec] = {
-    "car": RobotSpec("car", ("x", "y", "theta"), (0, 1), 2, ("radius", "wheel_radius", "track_width"), "xy"),
+    # base: "velocity" (the commanded (v, omega) reached with time constant response_time, as the
+    # reference set the kobuki's velocity) or "wheels" (two wheel velocity servos, the v0 car).
+    "car": RobotSpec("car", ("x", "y", "theta"), (0, 1), 2, ("radius", "wheel_radius", "track_width"), "xy",
+                     options=(("base", "wheels"), ("response_time", 0.01))),
     "quadrotor": RobotSpec(
         "quadrotor",
         ("x", "vx", "z", "vz", "phi", "omega"),
@@ -62,8 +68,13 @@ ROBOTS: dict[str, RobotSpec] = {
         4,
         ("radius", "mass", "inertia", "arm_length", "drag_linear", "drag_angular", "gravity"),
         "xz",
+        model_parameters=("mass", "inertia", "arm_length", "drag_linear", "drag_angular", "gravity"),
     ),
 }
+
+CAR_BASES = ("velocity", "wheels")
+COLLISION_MODES = ("contact", "inflated-centre")
+EVENT_RESOLUTIONS = ("exclusive", "assignment")
 
 
 @dataclass(frozen=True)
@@ -119,8 +130,43 @@ class Region:
 
 
 @dataclass(frozen=True)
+class Collision:
+    """How the full system detects a collision (``[collision]``).
+
+    ``contact``: a MuJoCo contact between the robot and a hazard at any physics substep.
+    ``inflated-centre`` (the reference quadrotor env's rule): the robot's centre point within
+    ``obstacle_margin`` of an obstacle box, or within ``arena_margin`` = (low u, high u, low v, high v)
+    of the arena's walls (quadrotor: left wall, right wall, ground, ceiling), at the end of a control
+    step; a MuJoCo contact during the step counts too.
+    """
+
+    mode: str = "contact"
+    obstacle_margin: float = 0.0
+    arena_margin: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Model:
+    """The reduced model that VI and MPC solve (``[model]``): its parameters, its action set, and the
+    goal and obstacle sets it plans against (by default the task's own)."""
+
+    params: dict[str, float]
+    action_low: np.ndarray
+    action_high: np.ndarray
+    goal: Region
+    obstacles: tuple[Box, ...]
+
+
+@dataclass(frozen=True)
 class Task:
-    """A validated task file. Arrays are read-only float64."""
+    """A validated task file. Arrays are read-only float64.
+
+    ``hash`` identifies the whole MDP (the full system); ``model_hash`` only what a VI grid or MPC
+    label depends on (reduced model, its goal/trap/obstacle sets, arena, rewards, tilt, dt); ``value_hash``
+    adds what an observation-based V^M depends on (the scene's obstacles and the sensor layout). So
+    changing the full system's mass keeps every V^M valid, while changing a goal invalidates them.
+    ``source`` is the resolved TOML (``extends`` and overrides applied): :func:`loads` rebuilds the task.
+    """
 
     name: str
     robot: RobotSpec
@@ -150,6 +196,15 @@ class Task:
     max_range: float
     noise_std: float
     extra: dict[str, Any] = field(default_factory=dict)   # sections owned by later stages ([vi], [mpc])
+    options: dict[str, Any] = field(default_factory=dict)  # the robot's optional full-system keys (car: base)
+    action_init_std: np.ndarray | None = None              # initial policy std per action, physical units
+    collision: Collision = Collision()
+    event_resolution: str = "exclusive"
+    model: Model | None = None
+    model_hash: str = ""
+    value_hash: str = ""
+    source: str = ""
+    overrides: tuple[str, ...] = ()
 
     @property
     def state_dim(self) -> int:
@@ -178,6 +233,22 @@ class Task:
     def outside_arena(self, position: np.ndarray, margin: float = 0.0) -> np.ndarray:
         p = np.asarray(position, dtype=float)
         return np.any((p < self.arena_low + margin) | (p > self.arena_high - margin), axis=-1)
+
+    @property
+    def label(self) -> str:
+        """The file (and overrides) this task came from, for messages."""
+        return f"{self.path}" + (f" with --set {' '.join(self.overrides)}" if self.overrides else "")
+
+    def reduced(self, matched: bool = False) -> "Task":
+        """The task as VI and MPC see it: the reduced model's parameters, action set, goal and
+        obstacles in place of the full system's. ``matched=True`` keeps the full system's parameters,
+        action range, goal and obstacles (the reduced model's equations are then fed the robot it
+        drives, in the world it drives in: a matched MPC expert)."""
+        if matched:
+            return self
+        m = self.model
+        return replace(self, params={**self.params, **m.params}, action_low=m.action_low,
+                       action_high=m.action_high, goal=m.goal, obstacles=m.obstacles)
 
 
 class _Reader:
@@ -296,16 +367,123 @@ def available() -> list[str]:
     return sorted(p.stem for p in TASKS.glob("*.toml"))
 
 
-def load(task: "str | Path | Task") -> Task:
-    """Load a task by name (``"car"``, ``"quadrotor"``, ``"trap_goal"``) or by path to a TOML file."""
+def load(task: "str | Path | Task", overrides: "tuple[str, ...] | list[str]" = ()) -> Task:
+    """Load a task by name (``"car"``, ``"quadrotor_v0"``, ...), by path to a TOML file, or from the
+    resolved TOML text an artifact or run recorded (a string with a newline); ``overrides`` are
+    ``"key=value"`` settings (``robot.mass=1.25``, ``action.low=[5,5]``, ``obstacles[1].low=[0,8]``)
+    applied after ``extends``, validated like the file itself."""
+    overrides = tuple(overrides)
     if isinstance(task, Task):
-        return task
+        if not overrides:
+            return task
+        return loads(task.source, task.path, overrides=task.overrides + overrides)
+    if isinstance(task, str) and "\n" in task:
+        return loads(task, Path("<resolved task>"), overrides=overrides)
+    path = _locate(str(task))
+    return _finish(path, _resolve(path, ()), overrides)
+
+
+def loads(text: str, origin: "str | Path" = "<text>", overrides: "tuple[str, ...]" = ()) -> Task:
+    """A task from TOML text (a recorded ``Task.source``); ``extends`` is resolved from ``origin``'s folder."""
+    origin = Path(origin)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise TaskError(f"{origin}: not valid TOML: {exc}") from exc
+    return _finish(origin, _extend(origin, raw, ()), tuple(overrides))
+
+
+def _locate(task: str, folder: Path | None = None) -> Path:
     path = Path(task)
-    if path.suffix != ".toml":
-        if str(task) not in available():
-            raise TaskError(f"unknown task {str(task)!r}: expected one of {available()} or a path to a .toml file")
-        path = TASKS / f"{task}.toml"
-    return _parse(path, read_toml(path, "task"))
+    if path.suffix == ".toml":
+        return path if folder is None or path.is_absolute() else folder / path
+    if task not in available():
+        raise TaskError(f"unknown task {task!r}: expected one of {available()} or a path to a .toml file")
+    return TASKS / f"{task}.toml"
+
+
+def _resolve(path: Path, chain: tuple[Path, ...]) -> dict:
+    return _extend(path, read_toml(path, "task"), chain)
+
+
+def _extend(path: Path, raw: dict, chain: tuple[Path, ...]) -> dict:
+    """``raw`` on top of the task it ``extends``: tables merge key by key; arrays (including arrays of
+    tables such as ``[[obstacles]]``) and region tables (``[goal]``, ``[trap]``, ``[model.goal]``)
+    replace the base's whole."""
+    if "extends" not in raw:
+        return raw
+    base_ref = raw.pop("extends")
+    if not isinstance(base_ref, str):
+        raise TaskError(f"{path}: field 'extends': expected a task name or a path, got {base_ref!r}")
+    base_path = _locate(base_ref, path.parent)
+    if base_path.resolve() in chain or base_path.resolve() == path.resolve():
+        raise TaskError(f"{path}: field 'extends': {base_ref!r} extends itself (chain "
+                        f"{' -> '.join(str(p) for p in (*chain, path, base_path))})")
+    return _merge(_resolve(base_path, (*chain, path.resolve())), raw)
+
+
+REGION_TABLES = ("goal", "trap")   # a region is one shape (disc or box): an extending file replaces it whole
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for key, value in top.items():
+        merge = isinstance(value, dict) and isinstance(out.get(key), dict) and key not in REGION_TABLES
+        out[key] = _merge(out[key], value) if merge else value
+    return out
+
+
+def parse_override(text: str) -> tuple[list, Any]:
+    """``"a.b[2].c=value"`` -> (``["a", "b", 2, "c"]``, value); the value is TOML (``1.25``, ``[5, 5]``,
+    ``"wheels"``), a bare word is taken as a string."""
+    if "=" not in text:
+        raise TaskError(f"--set {text!r}: expected key=value (e.g. robot.mass=1.25)")
+    key, value_text = (part.strip() for part in text.split("=", 1))
+    keys: list = []
+    for part in key.split("."):
+        name, _, rest = part.partition("[")
+        if not name or any(not c.isalnum() and c not in "_-" for c in name):
+            raise TaskError(f"--set {text!r}: bad key {key!r}")
+        keys.append(name)
+        while rest:
+            index, _, rest = rest.partition("]")
+            if not index.isdigit() or (rest and not rest.startswith("[")):
+                raise TaskError(f"--set {text!r}: bad index in {key!r}")
+            keys.append(int(index))
+            rest = rest[1:]
+    try:
+        value = tomllib.loads(f"v = {value_text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not value_text or any(c in value_text for c in "[]{}\"',= "):
+            raise TaskError(f"--set {text!r}: the value {value_text!r} is not a TOML value") from None
+        value = value_text
+    return keys, value
+
+
+def apply_overrides(raw: dict, overrides: "tuple[str, ...]", origin: Path) -> dict:
+    """A copy of ``raw`` with ``key=value`` overrides set (tables are created as needed)."""
+    raw = json.loads(json.dumps(raw))
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = raw
+        for depth, key in enumerate(keys[:-1]):
+            nxt = keys[depth + 1]
+            if isinstance(key, int):
+                if not isinstance(node, list) or key >= len(node):
+                    raise TaskError(f"{origin}: --set {text!r}: index {key} is out of range")
+                node = node[key]
+                continue
+            if not isinstance(node, dict):
+                raise TaskError(f"{origin}: --set {text!r}: {'.'.join(map(str, keys[:depth]))} is not a table")
+            node = node.setdefault(key, [] if isinstance(nxt, int) else {})
+        last = keys[-1]
+        if isinstance(last, int):
+            if not isinstance(node, list) or last >= len(node):
+                raise TaskError(f"{origin}: --set {text!r}: index {last} is out of range")
+        elif not isinstance(node, dict):
+            raise TaskError(f"{origin}: --set {text!r}: the parent of {last!r} is not a table")
+        node[last] = value
+    return raw
 
 
 def read_toml(path: Path, kind: str) -> dict:
@@ -318,11 +496,34 @@ def read_toml(path: Path, kind: str) -> dict:
         raise TaskError(f"{path}: not valid TOML: {exc}") from exc
 
 
+def _finish(path: Path, raw: dict, overrides: tuple[str, ...]) -> Task:
+    import tomli_w
+
+    if overrides:
+        raw = apply_overrides(raw, overrides, path)
+    source = tomli_w.dumps(raw)
+    label = Path(f"{path} (with --set {' '.join(overrides)})") if overrides else path
+    task = _parse(label, json.loads(json.dumps(raw)))
+    return replace(task, path=path.resolve() if path.exists() else path, source=source, overrides=overrides)
+
+
+def _digest(content) -> str:
+    return hashlib.sha256(json.dumps(content, sort_keys=True, default=_jsonable).encode()).hexdigest()
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (Box, Region)):
+        return {k: _jsonable(v) if isinstance(v, np.ndarray) else v for k, v in vars(value).items()}
+    raise TypeError(f"cannot hash {type(value).__name__}")
+
+
 def _parse(path: Path, raw: dict) -> Task:
     # The hash identifies the MDP: the solver tables ([vi], [mpc]) are recorded by their own artifacts,
     # so tuning a solver does not invalidate artifacts of the other one.
     mdp = {key: value for key, value in raw.items() if key not in SOLVER_SECTIONS}
-    digest = hashlib.sha256(json.dumps(mdp, sort_keys=True).encode()).hexdigest()
+    digest = _digest(mdp)
     top = _Reader(path, raw, "")
     name = top.string("name")
     robot = top.sub("robot")
@@ -349,32 +550,25 @@ def _parse(path: Path, raw: dict) -> Task:
     height = arena.number("height", positive=True)
     arena.done()
 
-    obstacles_raw = top._raw("obstacles", [])
-    if not isinstance(obstacles_raw, list):
-        raise top.error("obstacles", f"expected an array of tables [[obstacles]], got {obstacles_raw!r}")
-    obstacles = []
-    for i, entry in enumerate(obstacles_raw):
-        if not isinstance(entry, dict):
-            raise top.error(f"obstacles[{i}]", f"expected a table, got {entry!r}")
-        reader = _Reader(path, entry, f"obstacles[{i}].")
-        box = Box(reader.string("name", f"obstacle{i}"), reader.vector("low", 2), reader.vector("high", 2))
-        reader.done()
-        if np.any(box.low >= box.high):
-            raise reader.error("high", f"must exceed low {box.low.tolist()}, got {box.high.tolist()}")
-        if not box.intersects(arena_low, arena_high):
-            raise reader.error("low", f"obstacle {box.name!r} [{box.low.tolist()}, {box.high.tolist()}] lies "
-                                      f"outside the arena [{arena_low.tolist()}, {arena_high.tolist()}]")
-        obstacles.append(box)
+    obstacles = list(_read_obstacles(top, "obstacles", arena_low, arena_high, ()))
 
-    params = {key: robot.number(key, positive=key != "drag_linear" and key != "drag_angular",
-                                nonnegative=True) for key in spec.parameters}
+    params = _robot_params(robot, spec.parameters)
+    options = {}
+    for key, default in spec.options:
+        options[key] = robot.string(key, default) if isinstance(default, str) else robot.number(key, default, positive=True)
+    if spec.name == "car" and options["base"] not in CAR_BASES:
+        raise robot.error("base", f"expected one of {list(CAR_BASES)}, got {options['base']!r}")
     robot.done()
 
     action = top.sub("action")
     action_names = action.strings("names", 2)
-    action_low, action_high = action.vector("low", 2), action.vector("high", 2)
-    if np.any(action_low >= action_high):
-        raise action.error("high", f"must exceed low {action_low.tolist()}, got {action_high.tolist()}")
+    action_low, action_high = _action_range(action)
+    half_range = 0.5 * (action_high - action_low)
+    init_std = action.vector("init_std", 2, None)
+    if init_std is None:
+        init_std = _frozen(0.25 * half_range)   # D8: 0.25 in Box(-1, 1) units
+    elif np.any(init_std <= 0):
+        raise action.error("init_std", f"must be > 0 (physical units), got {init_std.tolist()}")
     action.done()
 
     start = top.sub("start")
@@ -398,6 +592,9 @@ def _parse(path: Path, raw: dict) -> Task:
         if region is None:
             continue
         ref = region.reference
+        if np.any(ref < arena_low) or np.any(ref > arena_high):
+            raise TaskError(f"{path}: field '{label}': its centre {ref.tolist()} lies outside the arena "
+                            f"{arena_low.tolist()}..{arena_high.tolist()}")
         for box in obstacles:
             if box.contains(ref):
                 raise TaskError(f"{path}: field '{label}': its centre {ref.tolist()} lies inside obstacle {box.name!r}")
@@ -420,14 +617,105 @@ def _parse(path: Path, raw: dict) -> Task:
     noise_std = sensor.number("noise_std", 0.0, nonnegative=True)
     sensor.done()
 
+    collision = Collision()
+    table = top.sub("collision", required=False)
+    if table is not None:
+        mode = table.string("mode", "contact")
+        if mode not in COLLISION_MODES:
+            raise table.error("mode", f"expected one of {list(COLLISION_MODES)}, got {mode!r}")
+        margin = table.number("obstacle_margin", 0.0, nonnegative=True)
+        arena_margin = table.vector("arena_margin", 4, [0.0, 0.0, 0.0, 0.0])
+        if np.any(arena_margin < 0):
+            raise table.error("arena_margin", f"must be >= 0, got {arena_margin.tolist()}")
+        if mode == "contact" and (margin or np.any(arena_margin)):
+            raise table.error("mode", "margins apply to mode 'inflated-centre' only")
+        collision = Collision(mode, margin, tuple(float(v) for v in arena_margin))
+        table.done()
+
+    event_resolution = "exclusive"
+    table = top.sub("events", required=False)
+    if table is not None:
+        event_resolution = table.string("resolution", "exclusive")
+        if event_resolution not in EVENT_RESOLUTIONS:
+            raise table.error("resolution", f"expected one of {list(EVENT_RESOLUTIONS)}, got {event_resolution!r}")
+        table.done()
+
+    model = _read_model(top, spec, params, action_low, action_high, goal, tuple(obstacles), arena_low, arena_high)
+
     extra = {key: top._raw(key) for key in SOLVER_SECTIONS if key in top.table}
     top.done()
+
+    # What a V^M depends on: the reduced model with its sets, the arena, rewards and tilt, dt (model_hash),
+    # plus the scene the rays see (value_hash). The full system's body, actions, collision rule, event
+    # order and episode limit are not in it.
+    model_content = {"robot": spec.name, "model": vars(model), "trap": trap,
+                     "arena": [arena_low, arena_high], "rewards": rewards, "tilt": tilt_angle, "dt": dt}
+    value_content = {**model_content, "radius": params["radius"], "obstacles": obstacles, "sensor": [angles, max_range],
+                     "arena_scene": [wall_thickness, height]}
     return Task(
-        name=name, robot=spec, description=description, path=path.resolve(), hash=digest, dt=dt,
+        name=name, robot=spec, description=description, path=path, hash=digest, dt=dt,
         physics_timestep=physics_timestep, frame_skip=frame_skip, max_steps=max_steps,
         arena_low=arena_low, arena_high=arena_high, wall_thickness=wall_thickness, height=height,
         obstacles=tuple(obstacles), params=params, action_names=action_names, action_low=action_low,
         action_high=action_high, start_low=start_low, start_high=start_high, goal=goal, trap=trap,
         rewards=rewards, tilt_angle=tilt_angle, ray_angles=_frozen(np.deg2rad(angles)),
-        max_range=max_range, noise_std=noise_std, extra=extra,
+        max_range=max_range, noise_std=noise_std, extra=extra, options=options, action_init_std=init_std,
+        collision=collision, event_resolution=event_resolution, model=model,
+        model_hash=_digest(model_content), value_hash=_digest(value_content),
     )
+
+
+def _robot_params(reader: _Reader, names) -> dict[str, float]:
+    return {key: reader.number(key, positive=not key.startswith("drag"), nonnegative=True) for key in names}
+
+
+def _action_range(reader: _Reader) -> tuple[np.ndarray, np.ndarray]:
+    low, high = reader.vector("low", 2), reader.vector("high", 2)
+    if np.any(low >= high):
+        raise reader.error("high", f"must exceed low {low.tolist()}, got {high.tolist()}")
+    return low, high
+
+
+def _read_obstacles(reader: _Reader, key: str, arena_low, arena_high, default) -> tuple[Box, ...]:
+    raw = reader._raw(key, default)
+    if raw is default:
+        return default
+    if not isinstance(raw, list):
+        raise reader.error(key, f"expected an array of tables [[{reader.prefix}{key}]], got {raw!r}")
+    boxes, names = [], set()
+    for i, entry in enumerate(raw):
+        if not isinstance(entry, dict):
+            raise reader.error(f"{key}[{i}]", f"expected a table, got {entry!r}")
+        item = _Reader(reader.file, entry, f"{reader.prefix}{key}[{i}].")
+        box = Box(item.string("name", f"obstacle{i}"), item.vector("low", 2), item.vector("high", 2))
+        item.done()
+        if np.any(box.low >= box.high):
+            raise item.error("high", f"must exceed low {box.low.tolist()}, got {box.high.tolist()}")
+        if not box.intersects(arena_low, arena_high):
+            raise item.error("low", f"obstacle {box.name!r} [{box.low.tolist()}, {box.high.tolist()}] lies "
+                                    f"outside the arena [{arena_low.tolist()}, {arena_high.tolist()}]")
+        if box.name in names:
+            raise item.error("name", f"duplicate obstacle name {box.name!r}")
+        names.add(box.name)
+        boxes.append(box)
+    return tuple(boxes)
+
+
+def _read_model(top: _Reader, spec: RobotSpec, params, action_low, action_high, goal, obstacles,
+                arena_low, arena_high) -> Model:
+    """``[model]``: the reduced model of VI and MPC. Every key defaults to the full system's value
+    (``[robot]`` parameters, ``[action]`` range, ``[goal]``, ``[[obstacles]]``)."""
+    table = top.sub("model", required=False)
+    if table is None:
+        return Model({k: params[k] for k in spec.model_parameters}, action_low, action_high, goal, obstacles)
+    model_params = {key: (table.number(key, nonnegative=True, positive=not key.startswith("drag"))
+                          if key in table.table else params[key]) for key in spec.model_parameters}
+    low, high = action_low, action_high
+    action = table.sub("action", required=False)
+    if action is not None:
+        low, high = _action_range(action)
+        action.done()
+    model_goal = _read_region(table, "goal", required=False) or goal
+    model_obstacles = _read_obstacles(table, "obstacles", arena_low, arena_high, obstacles)
+    table.done()
+    return Model(model_params, low, high, model_goal, model_obstacles)
