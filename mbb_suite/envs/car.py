@@ -64,6 +64,8 @@ class CarEnv(MBBEnv):
     def __init__(self, task=None, render_mode=None, width=480, height=480):
         super().__init__(task, render_mode, width, height)
         p = self.task.params
+        self._velocity_base = self.task.options["base"] == "velocity"
+        self._qpos, self._ctrl = self.data.qpos, self.data.ctrl   # fixed views
         self._half_track, self._wheel_radius = 0.5 * p["track_width"], p["wheel_radius"]
 
     def _state_low(self):
@@ -72,20 +74,32 @@ class CarEnv(MBBEnv):
     def _state_high(self):
         return np.array([*self.task.arena_high, np.pi])
 
-    def get_state(self) -> np.ndarray:
-        """``[x, y, theta]`` of the chassis, theta the yaw of its quaternion wrapped to (-pi, pi]."""
-        x_pos, y_pos, _, w, x, y, z = self.data.qpos[:7].tolist()
-        theta = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))   # in [-pi, pi]
-        return np.array([x_pos, y_pos, math.pi if theta == -math.pi else theta])
+    def _read_state(self) -> list[float]:
+        """``[x, y, theta]`` of the chassis, theta wrapped to (-pi, pi]: the yaw joint (velocity base)
+        or the yaw of the free joint's quaternion (wheels)."""
+        if self._velocity_base:
+            x_pos, y_pos, theta = self._qpos.tolist()
+            theta = math.remainder(theta, 2 * math.pi)                              # in [-pi, pi]
+        else:
+            x_pos, y_pos, _, w, x, y, z = self._qpos[:7].tolist()
+            theta = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))   # in [-pi, pi]
+        return [x_pos, y_pos, math.pi if theta == -math.pi else theta]
 
     def _write_state(self, state):
         x, y, theta = state
-        self.data.qpos[:7] = [x, y, 0.0, np.cos(0.5 * theta), 0.0, 0.0, np.sin(0.5 * theta)]
+        if self._velocity_base:
+            self.data.qpos[:] = [x, y, theta]
+        else:
+            self.data.qpos[:7] = [x, y, 0.0, np.cos(0.5 * theta), 0.0, 0.0, np.sin(0.5 * theta)]
 
     def _set_controls(self, v, omega):
-        spin = omega * self._half_track
-        self.data.ctrl[0] = (v - spin) / self._wheel_radius   # left wheel
-        self.data.ctrl[1] = (v + spin) / self._wheel_radius   # right wheel
+        ctrl = self._ctrl
+        if self._velocity_base:
+            ctrl[0], ctrl[2] = v, omega        # forward speed and yaw rate servos (ctrl[1]: the lateral damper)
+        else:
+            spin = omega * self._half_track
+            ctrl[0] = (v - spin) / self._wheel_radius   # left wheel
+            ctrl[1] = (v + spin) / self._wheel_radius   # right wheel
 
     def _ray_fan(self):
         # Horizontal fan about the heading (a 2-D laser scan, whatever small roll/pitch the chassis has):

@@ -1,5 +1,6 @@
-"""Compose the MuJoCo scene of a task: robot asset (``assets/<robot>.xml``) plus the arena, obstacles
-and goal/start/trap markers described by the task file, with MuJoCo's ``MjSpec``.
+"""Compose the MuJoCo scene of a task: robot asset (:func:`asset_path`: ``assets/quadrotor.xml``, and
+for the car ``assets/car_velocity.xml`` or ``assets/car.xml`` by its ``[robot] base``) plus the arena,
+obstacles and goal/start/trap markers described by the task file, with MuJoCo's ``MjSpec``.
 
 Conventions shared with the robot assets and the env:
 
@@ -19,7 +20,7 @@ import numpy as np
 from mbb_suite import task as task_lib
 from mbb_suite.paths import ASSETS
 
-__all__ = ["build_spec", "build_model", "to_xml", "wall_boxes", "RAY_GROUPS"]
+__all__ = ["build_spec", "build_model", "to_xml", "wall_boxes", "asset_path", "RAY_GROUPS"]
 
 HAZARD_CONAFFINITY = 2
 RAY_GROUPS = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)   # rays see geom group 0 only
@@ -123,9 +124,34 @@ def _add_camera_and_light(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
                        group=1, contype=0, conaffinity=0)
 
 
+def asset_path(task: task_lib.Task):
+    """The robot's MJCF: the car's base picks ``car_velocity.xml`` (v1) or ``car.xml`` (wheel servos, v0)."""
+    if task.robot.name == "car" and task.options["base"] == "velocity":
+        return ASSETS / "car_velocity.xml"
+    return ASSETS / f"{task.robot.name}.xml"
+
+
+def _apply_velocity_base(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
+    """The velocity car's servos: kv from the chassis' mass and yaw inertia so that each is a first-order
+    lag of time constant ``response_time`` (tau = m / kv, I_zz / kv); ctrl ranges from ``[action]``."""
+    tau = task.options["response_time"]
+    body = spec.body("robot")
+    mass, yaw_inertia = float(body.mass), float(body.inertia[2])
+    forward, lateral, yaw = spec.actuator("forward"), spec.actuator("lateral"), spec.actuator("yaw_rate")
+    for actuator, kv in ((forward, mass / tau), (yaw, yaw_inertia / tau)):
+        actuator.gainprm[0], actuator.biasprm[2] = kv, -kv        # MuJoCo's velocity servo: kv (ctrl - speed)
+    # The lateral damper is 10x stiffer (tau / 10): the sideways slip of a turn, omega v tau / 10, stays
+    # below 4 mm/s at the fastest turn (no tyre slip, as the Dubins car); implicit, so stable at any step.
+    lateral.biasprm[2] = -10.0 * mass / tau
+    forward.ctrlrange = [task.action_low[0], task.action_high[0]]
+    yaw.ctrlrange = [task.action_low[1], task.action_high[1]]
+
+
 def _apply_robot_params(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
     p = task.params
     if task.robot.name == "car":
+        if task.options["base"] == "velocity":
+            _apply_velocity_base(spec, task)
         chassis = spec.geom("chassis")
         chassis.size[0] = p["radius"]
         spec.geom("shell").size[0] = p["radius"]
@@ -161,7 +187,7 @@ def _apply_robot_params(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
 def build_spec(task: "str | task_lib.Task") -> mujoco.MjSpec:
     """The editable ``MjSpec`` of a task's scene (robot + arena + markers + camera)."""
     task = task_lib.load(task)
-    spec = mujoco.MjSpec.from_file(str(ASSETS / f"{task.robot.name}.xml"))
+    spec = mujoco.MjSpec.from_file(str(asset_path(task)))
     spec.modelname = task.name
     spec.option.timestep = task.physics_timestep
     _apply_robot_params(spec, task)
