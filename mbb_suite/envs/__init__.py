@@ -1,11 +1,29 @@
-"""Gymnasium environments of the suite: ``MBB/Car-v0``, ``MBB/Quadrotor-v0``, ``MBB/TrapGoal-v0``."""
+"""Gymnasium environments of the suite, one id per task file.
+
+| Id | Task file | Full system |
+|----|-----------|-------------|
+| ``MBB/Car-v1`` | ``tasks/car.toml`` | velocity-controlled car (the reference's kobuki) |
+| ``MBB/Quadrotor-v1`` | ``tasks/quadrotor.toml`` | 1.52 kg planar quadrotor, thrust [7, 10] N |
+| ``MBB/TrapGoal-v1`` | ``tasks/trap_goal.toml`` | the same quadrotor, thrust [6.4, 9] N, a +100 trap |
+| ``MBB/Car-v0`` | ``tasks/car_v0.toml`` | wheel-servo car, v, omega in [-2, 2] |
+| ``MBB/Quadrotor-v0`` | ``tasks/quadrotor_v0.toml`` | 1.25 kg quadrotor of appendix Eq. (10), thrust [5, 11] N |
+| ``MBB/TrapGoal-v0`` | ``tasks/trap_goal_v0.toml`` | the same, with the trap |
+
+``gym.make(id, task=...)`` takes any task name or file of the id's robot; :func:`make` builds the raw
+env of any task by its robot kind. The class docstrings are the spec.
+"""
 
 from mbb_suite.envs.base import EVENTS, MBBEnv
 from mbb_suite.envs.car import CarEnv
 from mbb_suite.envs.quadrotor import QuadrotorEnv, TrapGoalEnv
 
-ENV_IDS = {"car": "MBB/Car-v0", "quadrotor": "MBB/Quadrotor-v0", "trap_goal": "MBB/TrapGoal-v0"}
+# task name -> Gymnasium id
+ENV_IDS = {
+    "car": "MBB/Car-v1", "quadrotor": "MBB/Quadrotor-v1", "trap_goal": "MBB/TrapGoal-v1",
+    "car_v0": "MBB/Car-v0", "quadrotor_v0": "MBB/Quadrotor-v0", "trap_goal_v0": "MBB/TrapGoal-v0",
+}
 _CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv}
+_ENTRY_CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv, "trap_goal": TrapGoalEnv}
 
 
 def make(task, **kwargs) -> MBBEnv:
@@ -17,12 +35,13 @@ def make(task, **kwargs) -> MBBEnv:
 
 
 def register() -> None:
+    """Register the six ids (idempotent); each passes its task name as the default ``task``."""
     import gymnasium as gym
 
-    for cls, env_id in ((CarEnv, ENV_IDS["car"]), (QuadrotorEnv, ENV_IDS["quadrotor"]),
-                        (TrapGoalEnv, ENV_IDS["trap_goal"])):
+    for task_name, env_id in ENV_IDS.items():
+        cls = _ENTRY_CLASSES[task_name.removesuffix("_v0")]
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=f"{cls.__module__}:{cls.__name__}")
+            gym.register(id=env_id, entry_point=f"{cls.__module__}:{cls.__name__}", kwargs={"task": task_name})
 
 
 __all__ = ["MBBEnv", "CarEnv", "QuadrotorEnv", "TrapGoalEnv", "EVENTS", "ENV_IDS", "make", "register"]

@@ -1,4 +1,17 @@
-"""The MuJoCo environment shared by every task; robot-specific parts live in the subclasses."""
+"""The MuJoCo environment shared by every task; robot-specific parts live in the subclasses.
+
+Events (``info["event"]``) and how a step's events become one, per the task file:
+
+* collision, ``[collision] mode``: ``"contact"`` -- a MuJoCo contact between the robot and a hazard at any
+  physics substep (the step stops there); ``"inflated-centre"`` -- that, or the robot's centre point (its
+  low-dimensional position) within ``obstacle_margin`` of an obstacle box or within ``arena_margin`` of
+  the arena's sides at the end of the control step (closed sets: exactly at the margin collides).
+* ``[events] resolution``: ``"exclusive"`` -- collision, tilt, goal, trap, timeout: the first that
+  holds wins; ``"assignment"`` (the reference Trap-Goal env) -- the rewards are assigned in order and
+  the last assignment wins: collision, then goal or else trap, then tilt, then the step limit.
+
+Every event ends the episode with ``terminated=True`` and pays ``[rewards]`` of that event.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +26,31 @@ from mbb_suite import scene
 from mbb_suite import task as task_lib
 
 EVENTS = ("none", "goal", "collision", "tilt", "trap", "timeout")
+
+
+def _inflated_centre_test(task: task_lib.Task) -> Callable[[float, float], bool] | None:
+    """The ``inflated-centre`` collision rule in plain floats (it runs every step), or None for
+    ``contact``: the centre ``(u, v)`` in an obstacle box grown by ``obstacle_margin`` (as
+    ``task.in_obstacle``) or within ``arena_margin`` of the arena's sides (closed sets)."""
+    rule = task.collision
+    if rule.mode != "inflated-centre":
+        return None
+    m = float(rule.obstacle_margin)
+    boxes = tuple((float(b.low[0]) - m, float(b.high[0]) + m, float(b.low[1]) - m, float(b.high[1]) + m)
+                  for b in task.obstacles)
+    m_ulow, m_uhigh, m_vlow, m_vhigh = rule.arena_margin
+    u_low, v_low = float(task.arena_low[0]) + m_ulow, float(task.arena_low[1]) + m_vlow
+    u_high, v_high = float(task.arena_high[0]) - m_uhigh, float(task.arena_high[1]) - m_vhigh
+
+    def hit(u: float, v: float) -> bool:
+        if u <= u_low or u >= u_high or v <= v_low or v >= v_high:
+            return True
+        for lu, hu, lv, hv in boxes:
+            if lu <= u <= hu and lv <= v <= hv:
+                return True
+        return False
+
+    return hit
 
 
 def _region_test(region: task_lib.Region | None) -> Callable[[float, float, float], bool]:
@@ -63,16 +101,29 @@ class MBBEnv(gym.Env):
 
         self._action_mid = 0.5 * (self.task.action_high + self.task.action_low)
         self._action_half = 0.5 * (self.task.action_high - self.task.action_low)
+        # Plain floats and fixed views for the per-step path (views of MjData stay valid for its life).
+        self._mid0, self._mid1 = map(float, self._action_mid)
+        self._half0, self._half1 = map(float, self._action_half)
+        self._sensordata = self.data.sensordata
+        self._lidar_xpos = self.data.site_xpos[self._lidar_site]
+        self._substeps = range(self._frame_skip - 1)
+        self._noise_std = float(self.task.noise_std)
+        self._max_range = float(self.task.max_range)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         n_rays = len(self.task.ray_angles)
         low = np.concatenate([self._state_low(), np.zeros(n_rays)]).astype(np.float32)
         high = np.concatenate([self._state_high(), np.full(n_rays, self.task.max_range)]).astype(np.float32)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
 
-        self._pos_index = tuple(self.task.robot.position_index)
+        self._u_index, self._v_index = self.task.robot.position_index
         self._angle_index = self.task.robot.angle_index
         self._in_goal, self._in_trap = _region_test(self.task.goal), _region_test(self.task.trap)
         self._tilt = math.inf if self.task.tilt_angle is None else float(self.task.tilt_angle)
+        self._max_steps = self.task.max_steps
+        self._rewards = {"none": 0.0, **self.task.rewards}
+        self._inflated_hit = _inflated_centre_test(self.task)
+        resolution = self.task.event_resolution
+        self._resolve = {"exclusive": self._event_exclusive, "assignment": self._event_assignment}[resolution]
         self._ray_vec = np.zeros(3 * n_rays)
         self._ray_fan_matrix = self._ray_fan()
         self._cos_sin = np.zeros(2)
@@ -88,9 +139,16 @@ class MBBEnv(gym.Env):
 
     def _state_low(self) -> np.ndarray: raise NotImplementedError
     def _state_high(self) -> np.ndarray: raise NotImplementedError
-    def get_state(self) -> np.ndarray: raise NotImplementedError
+    def _read_state(self) -> list[float]:
+        """The low-dimensional state as plain floats (angle wrapped to (-pi, pi]), read from ``MjData``."""
+        raise NotImplementedError
+
     def _write_state(self, state: np.ndarray) -> None: raise NotImplementedError
     def _set_controls(self, first: float, second: float) -> None: raise NotImplementedError
+
+    def get_state(self) -> np.ndarray:
+        """The low-dimensional state (float64, a fresh array; layout in the class docstring)."""
+        return np.array(self._read_state())
 
     def _ray_fan(self) -> np.ndarray:
         """The fixed fan as a ``(3 * n_rays, 2)`` matrix ``F``: at state angle ``a`` (car heading,
@@ -113,39 +171,46 @@ class MBBEnv(gym.Env):
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got {a.shape}")
-        a0, a1 = float(a[0]), float(a[1])
+        if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
+            a0, a1 = action.tolist()                     # the common case: exact Python floats
+        else:
+            a = np.asarray(action, dtype=np.float64)
+            if a.shape != (2,):
+                raise ValueError(f"action must have shape (2,), got {a.shape}")
+            a0, a1 = float(a[0]), float(a[1])
         if not (math.isfinite(a0) and math.isfinite(a1)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
+            raise ValueError(f"action must be finite, got {[a0, a1]}")
         # Documented convention: finite actions outside [-1, 1] are clipped, like any actuator limit.
-        a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
-        mid, half = self._action_mid, self._action_half
-        self._set_controls(mid[0] + half[0] * a0, mid[1] + half[1] * a1)
+        a0 = -1.0 if a0 < -1.0 else (1.0 if a0 > 1.0 else a0)
+        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)
+        self._set_controls(self._mid0 + self._half0 * a0, self._mid1 + self._half1 * a1)
 
-        m, d, adr = self.model, self.data, self._hazard_adr
+        m, d, sensor, adr = self.model, self.data, self._sensordata, self._hazard_adr
         # Invariant: the position/velocity stages (incl. the hazard contact sensor) are computed at the
         # current state -- by reset's mj_forward or by the mj_step1 that ends every step -- so the first
         # substep is the control-dependent half of mj_step only (MuJoCo's documented step1/step2 split).
         mujoco.mj_step2(m, d)
         collided = False
-        for _ in range(self._frame_skip - 1):
-            mujoco.mj_step(m, d)                 # its forward pass checks the state it starts from
-            if d.sensordata[adr] > 0:
+        step = mujoco.mj_step
+        for _ in self._substeps:
+            step(m, d)                           # its forward pass checks the state it starts from
+            if sensor[adr] > 0:
                 collided = True
                 break
         mujoco.mj_step1(m, d)                    # positions, contacts and sensors at the final state
-        collided = collided or d.sensordata[adr] > 0
+        collided = collided or sensor[adr] > 0
         self._steps += 1
 
-        state = self.get_state()
-        event = self._event(state, collided)
-        reward = 0.0 if event == "none" else self.task.rewards[event]
-        terminated = event != "none"
-        if terminated:
+        values = self._read_state()
+        u, v, angle = values[self._u_index], values[self._v_index], values[self._angle_index]
+        if not collided and self._inflated_hit is not None:
+            collided = self._inflated_hit(u, v)
+        event = self._resolve(u, v, angle, collided)
+        state = np.array(values)
+        if event != "none":
             self._started = False
-        return self._observation(state), reward, terminated, False, self._info(state, event)
+            return self._observation(state, angle), self._rewards[event], True, False, self._info(state, event)
+        return self._observation(state, angle), 0.0, False, False, {"state": state, "event": "none", "is_success": False}
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -166,19 +231,40 @@ class MBBEnv(gym.Env):
 
     # --- pieces -----------------------------------------------------------------------------------
     def _event(self, state: np.ndarray, collided: bool) -> str:
+        """The event of a step ending at ``state``; ``collided``: a MuJoCo contact during the step
+        (``step`` runs the same rule on the floats it has already read)."""
+        u, v, angle = float(state[self._u_index]), float(state[self._v_index]), float(state[self._angle_index])
+        if not collided and self._inflated_hit is not None:
+            collided = self._inflated_hit(u, v)
+        return self._resolve(u, v, angle, collided)
+
+    def _event_exclusive(self, u: float, v: float, angle: float, collided: bool) -> str:
         """D5: collision -> tilt -> goal -> trap -> timeout; the first that holds wins."""
         if collided:
             return "collision"
-        angle = float(state[self._angle_index])
         if abs(angle) > self._tilt:
             return "tilt"
-        u, v = float(state[self._pos_index[0]]), float(state[self._pos_index[1]])
         if self._in_goal(u, v, angle):
             return "goal"
         if self._in_trap(u, v, angle):
             return "trap"
-        if self._steps >= self.task.max_steps:
+        if self._steps >= self._max_steps:
             return "timeout"
+        return "none"
+
+    def _event_assignment(self, u: float, v: float, angle: float, collided: bool) -> str:
+        """The reference Trap-Goal env's order: collision, then goal (else trap), then tilt, then the step
+        limit are assigned in turn and the last wins -- tested here from the last one back."""
+        if self._steps >= self._max_steps:
+            return "timeout"
+        if abs(angle) > self._tilt:
+            return "tilt"
+        if self._in_goal(u, v, angle):
+            return "goal"
+        if self._in_trap(u, v, angle):
+            return "trap"
+        if collided:
+            return "collision"
         return "none"
 
     def ray_distances(self, state: np.ndarray | None = None) -> np.ndarray:
@@ -186,18 +272,20 @@ class MBBEnv(gym.Env):
         ``state`` may be passed when the caller has just read it."""
         return self._cast_rays(self.get_state() if state is None else state).copy()
 
-    def _cast_rays(self, state: np.ndarray) -> np.ndarray:
-        """Ranges into the env's own buffer (overwritten by the next cast; callers copy)."""
-        self._ray_directions(state, self._ray_vec)
-        mujoco.mj_multiRay(self.model, self.data, self.data.site_xpos[self._lidar_site], self._ray_vec,
-                           scene.RAY_GROUPS, 1, -1, self._ray_geom, self._ray_dist, None, self._n_rays,
-                           self.task.max_range)
-        np.copyto(self._ray_dist, self.task.max_range, where=self._ray_geom < 0)   # nothing within range
+    def _cast_rays(self, state: np.ndarray, angle: float | None = None) -> np.ndarray:
+        """Ranges into the env's own buffer (overwritten by the next cast; callers copy); ``angle`` is
+        ``state``'s angle when the caller has it as a float."""
+        self._ray_directions(state, self._ray_vec, angle)
+        mujoco.mj_multiRay(self.model, self.data, self._lidar_xpos, self._ray_vec, scene.RAY_GROUPS, 1, -1,
+                           self._ray_geom, self._ray_dist, None, self._n_rays, self._max_range)
+        if -1 in self._ray_geom.tolist():        # nothing within range (a list test: cheaper than numpy's)
+            np.copyto(self._ray_dist, self._max_range, where=self._ray_geom < 0)
         return self._ray_dist
 
-    def _ray_directions(self, state: np.ndarray, out: np.ndarray) -> None:
+    def _ray_directions(self, state: np.ndarray, out: np.ndarray, angle: float | None = None) -> None:
         # One matrix-vector product into the buffer (this runs every step).
-        angle = state[self._angle_index]
+        if angle is None:
+            angle = float(state[self._angle_index])
         self._cos_sin[0], self._cos_sin[1] = math.cos(angle), math.sin(angle)
         np.dot(self._ray_fan_matrix, self._cos_sin, out=out)
 
@@ -211,12 +299,12 @@ class MBBEnv(gym.Env):
         """World position ``(3,)`` the rays start from (the robot's ``lidar`` site)."""
         return self.data.site_xpos[self._lidar_site].copy()
 
-    def _observation(self, state: np.ndarray) -> np.ndarray:
+    def _observation(self, state: np.ndarray, angle: float | None = None) -> np.ndarray:
         """A fresh float32 array ``[state, rays]`` (never a view of internal buffers)."""
-        rays = self._cast_rays(state)             # concatenate below copies it
-        if self.task.noise_std > 0:
+        rays = self._cast_rays(state, angle)      # concatenate below copies it
+        if self._noise_std > 0:
             # Noisy ranges stay physical: clipped to [0, max_range].
-            rays = np.clip(rays + self.np_random.normal(0.0, self.task.noise_std, rays.shape), 0.0, self.task.max_range)
+            rays = np.clip(rays + self.np_random.normal(0.0, self._noise_std, rays.shape), 0.0, self._max_range)
         return np.concatenate((state, rays), dtype=np.float32)
 
     def _info(self, state: np.ndarray, event: str) -> dict[str, Any]:

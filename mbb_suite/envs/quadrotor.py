@@ -71,12 +71,16 @@ class QuadrotorEnv(MBBEnv):
     def _state_high(self):
         return np.array([self.task.arena_high[0], np.inf, self.task.arena_high[1], np.inf, np.pi, np.inf])
 
-    def get_state(self) -> np.ndarray:
+    def __init__(self, task=None, render_mode=None, width=480, height=480):
+        super().__init__(task, render_mode, width, height)
+        self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl   # fixed views
+
+    def _read_state(self) -> list[float]:
         """``[x, vx, z, vz, phi, omega]`` read from the three joints (phi wrapped to (-pi, pi])."""
-        x, z, phi = self.data.qpos[:3].tolist()
-        vx, vz, omega = self.data.qvel[:3].tolist()
+        x, z, phi = self._qpos.tolist()
+        vx, vz, omega = self._qvel.tolist()
         phi = math.remainder(phi, 2 * math.pi)   # in [-pi, pi]
-        return np.array([x, vx, z, vz, math.pi if phi == -math.pi else phi, omega])
+        return [x, vx, z, vz, math.pi if phi == -math.pi else phi, omega]
 
     def _write_state(self, state):
         x, vx, z, vz, phi, omega = state
@@ -84,7 +88,7 @@ class QuadrotorEnv(MBBEnv):
         self.data.qvel[:3] = [vx, vz, omega]
 
     def _set_controls(self, thrust1, thrust2):
-        ctrl = self.data.ctrl
+        ctrl = self._ctrl
         ctrl[0], ctrl[1] = thrust1, thrust2
 
     def _ray_fan(self):
