@@ -3,8 +3,11 @@
   inertial is exactly m and I_yy; joint damping realises the drag terms C_D^v (slides) and C_D^psi
   (hinge). Two thrusters at -l and +l along body x push along body +z: thrust1 at -l gives +y torque,
   so omega_dot = (l (F1 - F2) - C_D^psi omega) / I_yy as in the paper.
-  Mass, inertia, arm length, drag and thrust range are overwritten from the task file by
-  mbb_suite.scene; the numbers below are the defaults of DECISIONS D3.
+  Mass, inertia, arm length (thrust sites, rotors, motors and the frame's half-length), drag and thrust
+  range are overwritten from the task file's [robot] and [action] by mbb_suite.scene; the numbers below
+  are the appendix's (DECISIONS D3, the v0 tasks). v1 (tasks/quadrotor.toml, trap_goal.toml): 1.52 kg,
+  I_yy 0.131, arm 0.4 m (half-span 0.46 m with the 0.06 m rotors), no drag. The explicit inertial is
+  the whole body (MuJoCo ignores the geoms' mass when a body has one).
   Collision bits: hazards (walls, ground, ceiling, obstacles) have conaffinity=2; robot geoms contype=2.
 -->
 <mujoco model="quadrotor">

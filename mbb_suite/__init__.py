@@ -1,7 +1,10 @@
 """mbb-suite: MuJoCo benchmark suite for MBB, model-based baselines guiding model-free RL.
 
-Importing the package registers the Gymnasium envs ``MBB/Car-v0``, ``MBB/Quadrotor-v0`` and
-``MBB/TrapGoal-v0`` (also reachable as ``gym.make("mbb_suite:MBB/Car-v0")``).
+Importing the package registers the Gymnasium envs ``MBB/Car-v1``, ``MBB/Quadrotor-v1`` and
+``MBB/TrapGoal-v1`` (the paper's full systems: ``tasks/car.toml``, ``quadrotor.toml``, ``trap_goal.toml``)
+and ``MBB/Car-v0``, ``MBB/Quadrotor-v0``, ``MBB/TrapGoal-v0`` (the suite's first settings:
+``tasks/*_v0.toml``), also reachable as ``gym.make("mbb_suite:MBB/Car-v1")``; ``mbb_suite.envs.ENV_IDS``
+maps task names to ids.
 """
 
 import os

@@ -71,10 +71,13 @@ def _region_test(region: task_lib.Region | None) -> Callable[[float, float, floa
 
 
 class MBBEnv(gym.Env):
-    """Base class: one task file, one composed MuJoCo scene, sparse event rewards (DECISIONS D1-D5).
+    """Base class: one task file, one composed MuJoCo scene, sparse event rewards (DECISIONS D1-D5),
+    the task's collision rule and event resolution (module docstring).
 
-    Subclasses define how the low-dimensional state is read from and written to ``MjData``, how a
-    physical action becomes actuator controls, and the directions of the range rays.
+    Subclasses define how the low-dimensional state is read from (``_read_state``, plain floats) and
+    written to ``MjData``, how a physical action becomes actuator controls, and the directions of the
+    range rays. ``step`` runs ``frame_skip`` physics steps, then one ``mj_multiRay``; everything else it
+    does is in plain floats or preallocated buffers (``make bench``: env steps/s >= 0.7 x that physics).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}

@@ -1,4 +1,4 @@
-"""Differential-drive car task."""
+"""Car tasks: the velocity base (``MBB/Car-v1``) and the wheel-servo differential drive (``MBB/Car-v0``)."""
 
 from __future__ import annotations
 
@@ -11,20 +11,32 @@ from mbb_suite.envs.base import MBBEnv
 
 class CarEnv(MBBEnv):
     """## Description
-    A differential-drive car (two driven wheels with velocity servos and two casters, like the
-    original TurtleBot) drives in a walled 9.8 m x 9.8 m square with six 0.7 m cubes and must reach
-    the disc of radius 1 around (3.5, 3.5) facing 110 deg +- 0.75 rad. The commanded (v, omega) become
-    wheel velocity targets; the 3-D Dubins car of ``mbb_suite.models`` approximates this system.
-    Every number comes from the task file (default ``tasks/car.toml``).
+    A car in a walled 9.8 m x 9.8 m square (walls at x, y = +-4.9) with six 0.7 m cubes must reach the
+    disc of radius 1 around (3.5, 3.5) facing 110 deg +- 0.75 rad. The 3-D Dubins car of
+    ``mbb_suite.models`` (appendix Eq. 16) is the reduced model of VI and MPC. Every number comes from
+    the task file; the task's ``[robot] base`` picks the full system:
+
+    * ``MBB/Car-v1`` (``tasks/car.toml``, base ``"velocity"``): the reference set the kobuki's velocity
+      directly. The chassis slides in x and y and turns about z at a fixed height
+      (``assets/car_velocity.xml``, no wheel contacts, 10 ms physics steps); velocity servos on its
+      forward speed and yaw rate reach the command with time constant ``response_time`` = 0.01 s (97 %
+      of a step change within one 50 ms control step), and a stiff damper holds its sideways speed at
+      0. It tracks the Dubins car to about 1 cm over 1 s of random commands.
+    * ``MBB/Car-v0`` (``tasks/car_v0.toml``, base ``"wheels"``): a differential-drive robot like the
+      original TurtleBot (``assets/car.xml``): two driven wheels with torque-limited velocity servos
+      (0.2-0.3 s lag, tyre slip), two casters, 2.5 ms physics steps.
 
     ## Action space
-    ``Box(-1, 1, (2,), float32)``, mapped linearly onto the task's physical ranges; finite values
-    outside [-1, 1] are clipped; NaN/inf or a wrong shape raise ``ValueError``.
+    ``Box(-1, 1, (2,), float32)``, mapped linearly onto the task's physical ranges (``[action]``);
+    finite values outside [-1, 1] are clipped; NaN/inf or a wrong shape raise ``ValueError``.
 
-    | Num | Action | Physical range (default) | Unit |
-    |-----|--------|--------------------------|------|
-    | 0 | forward speed v | [-2, 2] | m/s |
-    | 1 | turn rate omega | [-2, 2] | rad/s |
+    | Num | Action | v1 range | v0 range | Unit |
+    |-----|--------|----------|----------|------|
+    | 0 | forward speed v (v1: 0.6 m/s at action 0, the reference's forward bias) | [-0.8, 2] | [-2, 2] | m/s |
+    | 1 | turn rate omega (counter-clockwise positive) | [-2, 2] | [-2, 2] | rad/s |
+
+    v1 sets the servos' targets to (v, omega) (sideways speed 0); v0 sets the wheel speed targets
+    (v -+ omega track_width / 2) / wheel_radius.
 
     ## Observation space
     ``Box(float32, (11,))``.
@@ -36,26 +48,33 @@ class CarEnv(MBBEnv):
     | 2 | heading theta, wrapped to (-pi, pi] | rad |
     | 3-10 | ranges d1..d8 of 8 horizontal rays at -78.83 .. 78.67 deg about the heading, capped at 30 | m |
 
-    Rays see walls and obstacles, never the robot or the markers.
+    Rays start at the ``lidar`` site (0.3 m above the floor) and see walls and obstacles, never the
+    robot or the markers.
 
-    ## Rewards and events (exclusive, the first that holds wins)
+    ## Rewards and events (exclusive, the first that holds wins; v1 and v0 alike)
     | Event | Condition | Reward |
     |-------|-----------|--------|
-    | collision | MuJoCo contact between the chassis and a wall or cube | -400 |
+    | collision | MuJoCo contact between the chassis (a sphere of the footprint radius 0.177 m) and a wall or cube, at any physics substep | -400 |
     | goal | ||(x, y) - (3.5, 3.5)|| <= 1 and |wrap(theta - 110 deg)| <= 0.75 | +1000 |
     | timeout | 300 steps (15 s) | -400 |
     | none | otherwise | 0 |
 
-    Every event ends the episode with ``terminated=True`` (the timeout is a scored outcome, D5).
-    ``info`` holds ``state`` (``[x, y, theta]``, float64), ``event`` and ``is_success``.
+    Every event ends the episode with ``terminated=True`` (the timeout is a scored outcome, D5);
+    ``truncated`` is always False. ``info`` holds ``state`` (``[x, y, theta]``, float64), ``event`` and
+    ``is_success`` (the goal).
 
     ## Starting state
-    Uniform over ``[start.low, start.high]`` of ``[x, y, theta]`` (default x in [-0.72, 0.28],
+    Uniform over ``[start.low, start.high]`` of ``[x, y, theta]`` (x in [-0.72, 0.28],
     y in [-3.77, -2.77], theta in [0, pi]), at rest; or exactly ``options["state"]`` in
-    ``reset(options={"state": [x, y, theta]})`` (``ValueError`` outside the arena or in collision).
+    ``reset(options={"state": [x, y, theta]})`` (``ValueError`` outside the arena or in contact).
 
     ## Arguments
-    ``gym.make("MBB/Car-v0", task="car" | path, render_mode=None | "rgb_array", width=480, height=480)``
+    ``gym.make("MBB/Car-v1" | "MBB/Car-v0", task=name | path, render_mode=None | "rgb_array",
+    width=480, height=480)``: ``task`` (default the id's task file) may be any car task file.
+
+    ## Version history
+    * v1: velocity base, forward-biased speed range [-0.8, 2] m/s, 10 ms physics steps.
+    * v0: the suite's first car: wheel servos, symmetric speed range, 2.5 ms physics steps.
     """
 
     robot_name = "car"

@@ -1,4 +1,4 @@
-"""Planar quadrotor tasks (quadrotor, Trap-Goal)."""
+"""Planar quadrotor tasks: Quadrotor and Trap-Goal, v1 (the reference's 1.52 kg quadrotor) and v0."""
 
 from __future__ import annotations
 
@@ -13,20 +13,31 @@ class QuadrotorEnv(MBBEnv):
     """## Description
     A planar quadrotor (slide x, slide z and pitch hinge; two thrusters at -l and +l along the body
     x axis pushing along body +z) flies in the x-z plane of a hall with walls at x = +-4.9, the ground
-    at z = 0 and the ceiling at z = 9.75. Its MJCF implements appendix Eq. (10) exactly: mass m,
-    inertia I_yy, arm l, and joint damping equal to the drag coefficients C_D^v and C_D^psi.
-    ``MBB/Quadrotor-v0`` (``tasks/quadrotor.toml``) must reach the box [3, 5] x [8, 10] with
-    |phi| <= pi/3 through four obstacles; ``MBB/TrapGoal-v0`` (``tasks/trap_goal.toml``) has two
-    obstacles and a +100 trap region x in [-5, 0], z in [0, 1] that ends the episode.
+    at z = 0 and the ceiling at z = 9.75. Its MJCF implements appendix Eq. (10) exactly with the task's
+    ``[robot]`` parameters: mass m, inertia I_yy, arm l, joint damping equal to the drag coefficients
+    C_D^v and C_D^psi; frame and rotors follow the arm (half-span l + 0.06 m). The tasks:
+
+    * ``MBB/Quadrotor-v1`` (``tasks/quadrotor.toml``): the reference's Gazebo quadrotor, m = 1.52 kg
+      (hover at 7.45 N per motor), I_yy = 0.131, l = 0.4 m, no drag, thrust [7, 10] N, 100 steps; fly
+      from around (3.75, 2) through the "Francis" world (boxes left, top [0.25, 1.75] x [8, 9], right,
+      pillar) to the disc of radius 1 around (4, 9) with pitch in [0, pi/3].
+    * ``MBB/TrapGoal-v1`` (``tasks/trap_goal.toml``): the same quadrotor with thrust [6.4, 9] N (just
+      above hover), two obstacles (tower, shelf), a +100 trap x in [-5, 0], z in [0, 1] (|phi| <= pi/3)
+      and the goal disc around (4, 9) with pitch in [-pi/6, pi/3]; start around (0, 4); the reference's
+      reward assignment order.
+    * ``MBB/Quadrotor-v0``, ``MBB/TrapGoal-v0`` (``tasks/*_v0.toml``): the appendix's parameters for
+      the full system too (m = 1.25 kg, I_yy = 0.125, l = 0.3 m, C_D^v = 0.25, C_D^psi = 0.02255,
+      thrust [5, 11] N), the goal box Gamma_3 = [3, 5] x [8, 10] with |phi| <= pi/3, MuJoCo-contact
+      collisions, exclusive events, 200 steps; Quadrotor-v0's top box is [-0.75, 0.75] x [8, 9].
 
     ## Action space
     ``Box(-1, 1, (2,), float32)``, mapped linearly onto the thrust range of each motor; finite values
     outside [-1, 1] are clipped; NaN/inf or a wrong shape raise ``ValueError``.
 
-    | Num | Action | Physical range (default) | Unit |
-    |-----|--------|--------------------------|------|
-    | 0 | thrust F1 of the motor at body -x (positive pitch torque) | [5, 11] | N |
-    | 1 | thrust F2 of the motor at body +x | [5, 11] | N |
+    | Num | Action | Quadrotor-v1 | TrapGoal-v1 | v0 | Unit |
+    |-----|--------|--------------|-------------|----|------|
+    | 0 | thrust F1 of the motor at body -x (positive pitch torque) | [7, 10] | [6.4, 9] | [5, 11] | N |
+    | 1 | thrust F2 of the motor at body +x | [7, 10] | [6.4, 9] | [5, 11] | N |
 
     ## Observation space
     ``Box(float32, (14,))``.
@@ -41,25 +52,50 @@ class QuadrotorEnv(MBBEnv):
     | 5 | pitch rate omega | rad/s |
     | 6-13 | ranges d1..d8 of 8 rays in the body x-z plane at -65.69 .. 65.56 deg about body +z, capped at 30 | m |
 
-    ## Rewards and events (exclusive, the first that holds wins)
-    | Event | Condition | Quadrotor | Trap-Goal |
-    |-------|-----------|-----------|-----------|
-    | collision | MuJoCo contact with an obstacle, wall, ground or ceiling | -400 | -400 |
-    | tilt | |phi| > 1.4 | -800 | -800 |
-    | goal | 3 <= x <= 5, 8 <= z <= 10, |phi| <= pi/3 | +1000 | +1000 |
-    | trap | -5 <= x <= 0, 0 <= z <= 1, |phi| <= pi/3 | -- | +100 |
-    | timeout | 200 steps (10 s) | 0 | -1000 |
+    ## Events and rewards
+    Collision, v1 (``inflated-centre``, the reference's rule): at the end of a control step the centre
+    (x, z) lies in an obstacle box grown by 0.55 m, or x <= -4.4, x >= 4.4, z <= 0.6 or z >= 9.25 (closed
+    sets: exactly at the margin collides); a MuJoCo contact of frame or rotors with a hazard during the
+    step counts too. v0 (``contact``): a MuJoCo contact with an obstacle, wall, ground or ceiling at any
+    physics substep (the step stops there).
+
+    | Event | Condition | Quadrotor v1 / v0 | TrapGoal v1 / v0 |
+    |-------|-----------|-------------------|------------------|
+    | collision | see above | -400 | -400 |
+    | tilt | abs(phi) > 1.4 | -800 | -800 |
+    | goal | v1: ||(x, z) - (4, 9)|| <= 1 and pitch window; v0: 3 <= x <= 5, 8 <= z <= 10, abs(phi) <= pi/3 | +1000 | +1000 |
+    | trap | -5 <= x <= 0, 0 <= z <= 1, abs(phi) <= pi/3 | -- | +100 |
+    | timeout | the step limit: v1 100 steps (5 s), v0 200 steps (10 s) | 0 | -1000 |
     | none | otherwise | 0 | 0 |
 
-    Every event ends the episode with ``terminated=True``. ``info`` holds ``state``
-    (``[x, vx, z, vz, phi, omega]``, float64), ``event`` and ``is_success``.
+    Which event a step reports, when several hold:
+
+    * Quadrotor v1 and v0, TrapGoal-v0 (``exclusive``): collision, tilt, goal, trap, timeout -- the
+      first that holds wins.
+    * TrapGoal-v1 (``assignment``, the reference env): the rewards are assigned in order and the last
+      wins: collision (-400); then goal (+1000) or else trap (+100), overriding a collision; then tilt
+      (-800), overriding those; then the step limit (-1000), overriding everything. So a step that is
+      both trap and collision pays +100, and a goal reached at the last step pays -1000.
+
+    Every event ends the episode with ``terminated=True``; ``truncated`` is always False. ``info``
+    holds ``state`` (``[x, vx, z, vz, phi, omega]``, float64), ``event`` (the winning event) and
+    ``is_success`` (the goal).
 
     ## Starting state
-    Uniform over the task's ``[start.low, start.high]`` (quadrotor around (3.75, 2), Trap-Goal around
-    (0, 4), |phi| <= 0.1, at rest), or exactly ``options["state"]``.
+    Uniform over the task's ``[start.low, start.high]`` (Quadrotor x in [3.25, 4.25], z in [1.5, 2.5];
+    Trap-Goal x in [-0.5, 0.5], z in [3.5, 4.5]; |phi| <= 0.1, at rest), or exactly ``options["state"]``
+    (``ValueError`` outside the arena or in MuJoCo contact; a state within the v1 collision margins is
+    placed, and its first step ends in a collision).
 
     ## Arguments
-    ``gym.make("MBB/Quadrotor-v0" | "MBB/TrapGoal-v0", task=name | path, render_mode=None | "rgb_array")``
+    ``gym.make("MBB/Quadrotor-v1" | "MBB/TrapGoal-v1" | "MBB/Quadrotor-v0" | "MBB/TrapGoal-v0",
+    task=name | path, render_mode=None | "rgb_array", width=480, height=480)``: ``task`` (default the
+    id's task file) may be any quadrotor task file.
+
+    ## Version history
+    * v1: the reference's full system (1.52 kg, l = 0.4, no drag, its thrust ranges, goal disc,
+      centre-point collision margins, 100-step episodes; Trap-Goal: the reward assignment order).
+    * v0: the suite's first quadrotor tasks, the appendix's reduced-model parameters for the full system.
     """
 
     robot_name = "quadrotor"
@@ -103,4 +139,4 @@ class QuadrotorEnv(MBBEnv):
 
 class TrapGoalEnv(QuadrotorEnv):
     __doc__ = QuadrotorEnv.__doc__
-    default_task = "trap_goal"
+    default_task = "trap_goal"   # MBB/TrapGoal-v1 (and -v0 with task="trap_goal_v0"): the spec above
