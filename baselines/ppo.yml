@@ -4,8 +4,9 @@
 # rl-zoo does not know: the MBB variant and V^M artifact (command line), per-tensor gradient clipping
 # (as the reference code; `max_grad_norm` below is then applied per tensor) and the task's fixed
 # observation scaling, for every arm alike.
-# log_std_init = log(0.5 / half action range): an initial std of 0.5 in physical units.
-MBB/Car-v0: &car
+# log_std_init = log(init_std / half action range) for rl-zoo; `mbb-suite train` sets the initial
+# std per action from the task file's [action] init_std instead (physical units, any action range).
+MBB/Car-v1: &car
   n_envs: 1
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
@@ -21,9 +22,19 @@ MBB/Car-v0: &car
   max_grad_norm: 0.5
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-1.3862943611198906)"
 
-MBB/Quadrotor-v0: &quadrotor
+MBB/Quadrotor-v1:
+  <<: *car
+
+MBB/TrapGoal-v1:
+  <<: *car
+
+# v0: the initial std was 0.5 in physical units (car 0.5 / 2, quadrotor 0.5 / 3 of the half ranges).
+MBB/Car-v0:
+  <<: *car
+
+MBB/Quadrotor-v0: &quadrotor_v0
   <<: *car
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-1.791759469228055)"
 
 MBB/TrapGoal-v0:
-  <<: *quadrotor
+  <<: *quadrotor_v0

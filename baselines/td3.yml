@@ -1,6 +1,6 @@
 # TD3 hyper-parameters (paper Table II, DECISIONS D8), rl-zoo format keyed by env id. MBB-TD3 is
 # selected by `mbb-suite train --algo td3 --variant vi-fixed` (the V^M target lives outside this file).
-MBB/Car-v0: &car
+MBB/Car-v1: &car
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   learning_rate: !!float 1e-3
@@ -17,6 +17,15 @@ MBB/Car-v0: &car
   noise_type: 'normal'
   noise_std: 0.1
   policy_kwargs: "dict(net_arch=[256, 256])"
+
+MBB/Quadrotor-v1:
+  <<: *car
+
+MBB/TrapGoal-v1:
+  <<: *car
+
+MBB/Car-v0:
+  <<: *car
 
 MBB/Quadrotor-v0:
   <<: *car

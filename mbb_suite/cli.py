@@ -140,6 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
     curves.add_curves_parser(sub)
     paper.add_figure_parser(sub)
     viz.add_replay_parser(sub)
+    for name, command in sub.choices.items():   # every command that takes --task takes task variants too
+        dests = {action.dest for action in command._actions}
+        if "task" in dests and "set" not in dests and name != "demo":
+            command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                                 help="override a task-file setting (repeatable), e.g. --set robot.mass=1.25 "
+                                      "--set action.low=[5,5]")
     return parser
 
 
@@ -147,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     import mbb_suite  # noqa: F401  (sets MUJOCO_GL, registers the envs)
 
     args = build_parser().parse_args(argv)
+    if getattr(args, "set", None) and args.command not in ("train", "demo"):
+        from mbb_suite import task as task_lib
+
+        args.task = task_lib.load(args.task, args.set)   # commands take a name, a path or a loaded Task
     return int(args.func(args) or 0)
 
 

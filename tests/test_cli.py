@@ -2,6 +2,7 @@
 
 import matplotlib.image
 import mujoco
+import pytest
 
 from mbb_suite import cli
 
@@ -32,9 +33,14 @@ def test_replay_of_a_training_run(tmp_path, capsys):
 
 def test_scene_export_compiles(tmp_path):
     xml = tmp_path / "car.xml"
-    assert cli.main(["scene", "--task", "car", "--out", str(xml)]) == 0
+    assert cli.main(["scene", "--task", "car_v0", "--out", str(xml)]) == 0
     model = mujoco.MjModel.from_xml_path(str(xml))
     assert model.nu == 2 and any(model.geom(i).name == "obstacle_cube1" for i in range(model.ngeom))
+    # --set builds the variant: the top box of the quadrotor moved
+    assert cli.main(["scene", "--task", "quadrotor", "--set", "obstacles[1].low=[0.5, 8.0]", "--out", str(xml)]) == 0
+    model = mujoco.MjModel.from_xml_path(str(xml))
+    box = model.geom("obstacle_top")
+    assert box.pos[0] - box.size[0] == pytest.approx(0.5)
 
 
 def test_tasks_lists_every_env(capsys):

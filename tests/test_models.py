@@ -4,6 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from mbb_suite import task as task_lib
 from mbb_suite import envs, models
 
 
@@ -64,22 +65,23 @@ def _open_loop_error(task_name, start, actions):
 
 
 def test_mujoco_quadrotor_tracks_eq10_tightly():
-    """The quadrotor MJCF implements Eq. (10): 1 s of random thrusts drifts < 2 cm from the model."""
+    """The v0 quadrotor MJCF implements Eq. (10) with the appendix parameters (the v0 full system is
+    the reduced model): 1 s of random thrusts drifts < 2 cm from the model."""
     rng = np.random.default_rng(0)
     errors = []
     for start in ([0.0, 0.5, 3.0, 0.2, 0.1, 0.0], [-3.0, 0.0, 7.0, 0.0, -0.2, 0.3], [2.0, -0.5, 3.0, 0.0, 0.0, 0.0]):
         actions = rng.uniform(-0.6, 0.6, (20, 2))
-        errors.append(_open_loop_error("quadrotor", start, actions))
+        errors.append(_open_loop_error("quadrotor_v0", start, actions))
     assert max(errors) < 0.02, errors
 
 
 def test_mujoco_car_stays_near_the_dubins_model():
-    """The wheeled car lags its commands (torque-limited wheels, tyre slip), so the bound is looser:
+    """The wheeled v0 car lags its commands (torque-limited wheels, tyre slip), so the bound is looser:
     after 1 s of piecewise-constant random (v, omega) commands the position error is below 0.5 m,
     0.3 m on average (measured: mean 0.20 m, max 0.37 m over 24 sequences)."""
     rng = np.random.default_rng(0)
     starts = [[-3.5, -3.5, 0.8], [-1.0, -1.0, 0.0], [-3.0, 3.0, -1.0], [3.0, -3.0, 2.0]]
-    errors = [_open_loop_error("car", starts[k % 4], np.repeat(rng.uniform(-1, 1, (4, 2)), 5, axis=0))
+    errors = [_open_loop_error("car_v0", starts[k % 4], np.repeat(rng.uniform(-1, 1, (4, 2)), 5, axis=0))
               for k in range(12)]
     assert max(errors) < 0.5 and np.mean(errors) < 0.3, errors
     # ... and it is a real approximation, not a copy: some error remains.
@@ -89,8 +91,10 @@ def test_mujoco_car_stays_near_the_dubins_model():
 def test_models_read_task_parameters(tmp_path):
     from mbb_suite.paths import TASKS
 
-    text = (TASKS / "quadrotor.toml").read_text().replace("mass = 1.25", "mass = 2.5")
+    text = (TASKS / "quadrotor.toml").read_text().replace("mass = 1.52 ", "mass = 2.5 ")
     path = tmp_path / "heavy.toml"
     path.write_text(text)
-    assert models.from_task(str(path)).mass == 2.5
+    assert models.from_task(str(path)).mass == 1.25                 # the reduced model keeps [model]
+    assert models.from_task(str(path), matched=True).mass == 2.5    # the matched one follows [robot]
     assert envs.make(str(path)).model.body_mass[1] == pytest.approx(2.5)
+    assert models.from_task(task_lib.load("quadrotor", ["model.mass=1.4"])).mass == 1.4

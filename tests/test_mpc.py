@@ -36,7 +36,7 @@ def test_config_reads_the_appendix_numbers():
     np.testing.assert_array_equal(quad.position_weight, [1e4, 1e4])
     np.testing.assert_array_equal(quad.reference, [4, 9])
     # The MPC boxes are appendix Eq. (19).
-    boxes = mpc.obstacle_boxes(task_lib.load("quadrotor"), quad)
+    boxes = mpc.obstacle_boxes(task_lib.load("quadrotor").reduced(), quad)   # Eq. (19): the model's boxes
     eq19 = np.array([[3.25, -0.75, -3.75, 6.25], [1.25, 1.25, -7.5, 9.5], [-1.75, 5.75, -3.75, 6.25],
                      [0.75, 0.75, 0.5, 2.5]])
     b = np.stack([-boxes[:, 0, 0], boxes[:, 1, 0], -boxes[:, 0, 1], boxes[:, 1, 1]], axis=1)
@@ -63,6 +63,7 @@ def test_bad_mpc_table_names_file_and_field(tmp_path, old, new, field):
 @pytest.mark.parametrize("name", ["car", "quadrotor"])
 def test_open_loop_plan_satisfies_problem_15(name):
     t, s0 = _center_start(name)
+    t = t.reduced()                        # problem (15) is posed on the reduced model
     solver = mpc.get_solver(name)
     cfg = solver.config
     r = solver.solve(s0)
@@ -184,4 +185,4 @@ def test_run_mpc_writes_npz(tmp_path):
     assert data["states"].shape == (2, 81, 3) and data["actions"].shape == (2, 80, 2)
     assert data["statuses"].shape == (2,) and data["solve_times"].shape == (2,)
     np.testing.assert_allclose(data["starts"], mpc.sample_starts("car", 2, 3))
-    assert str(data["task"]) == "car" and str(data["task_hash"]) == task_lib.load("car").hash
+    assert str(data["task"]) == "car" and str(data["value_hash"]) == task_lib.load("car").value_hash

@@ -65,7 +65,7 @@ def test_labels_without_terminal_are_zero_and_start_terminal_is_one_row():
 
 def test_free_starts_are_mpc_feasible_nonterminal_and_seeded():
     for name in ("car", "quadrotor"):
-        t = task_lib.load(name)
+        t = task_lib.load(name).reduced()             # starts are free in the reduced model's world
         cfg = MPCConfig.from_task(t)
         s = data.sample_starts(t, 300, 5)
         np.testing.assert_array_equal(s, data.sample_starts(t, 300, 5))
@@ -119,7 +119,8 @@ def test_dataset_shapes_rays_failures_and_resume(tmp_path, monkeypatch):
     assert meta["counts"]["failed_by_status"] == {str(d["statuses"][3]): 1}
     assert meta["counts"]["solved"] == 3 and meta["feasible_only"] is True
     assert set(d["trajectory"].tolist()) == {0, 1, 2} and d["included"].tolist() == [True, True, True, False]
-    for key in ("task", "task_hash", "gamma", "dt", "horizon", "n", "seed", "solver", "counts", "version"):
+    for key in ("task", "value_hash", "model_hash", "task_toml", "gamma", "dt", "horizon", "n", "seed", "solver",
+                "counts", "version"):
         assert key in meta
     assert meta["source"] == "mpc" and meta["gamma"] == GAMMA and meta["horizon"] == H
 
@@ -157,7 +158,7 @@ def test_dataset_shapes_rays_failures_and_resume(tmp_path, monkeypatch):
             continue
         np.testing.assert_array_equal(r[key], d[key], err_msg=key)
     m = json.loads(str(r["metadata"]))
-    for key in ("counts", "solver", "gamma", "task_hash", "n", "horizon"):
+    for key in ("counts", "solver", "gamma", "value_hash", "n", "horizon"):
         assert m[key] == meta[key], key
 
 

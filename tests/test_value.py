@@ -36,7 +36,7 @@ def test_shipped_mlp_vm_generalises_to_fresh_states():
 
 
 def test_metadata_mismatch_names_the_field(tmp_path):
-    with pytest.raises(ValueError, match="field 'task'"):
+    with pytest.raises(ValueError, match="field 'value_hash'.*built for task 'car'"):
         value.load(VM_CAR, task="quadrotor")
     with pytest.raises(ValueError, match="field 'gamma'"):
         value.load(VM_CAR, task="car", gamma=0.99)
@@ -44,8 +44,10 @@ def test_metadata_mismatch_names_the_field(tmp_path):
         value.load(VI_CAR, task="car", gamma=0.99)
     changed = tmp_path / "car.toml"
     changed.write_text((TASKS / "car.toml").read_text().replace("goal = 1000.0", "goal = 900.0"))
-    with pytest.raises(ValueError, match="field 'task_hash'"):
+    with pytest.raises(ValueError, match="field 'value_hash'"):
         value.load(VM_CAR, task=task_lib.load(changed))
+    with pytest.raises(ValueError, match="field 'model_hash'"):
+        value.load(VI_CAR, task=task_lib.load(changed))
     with pytest.raises(FileNotFoundError, match="mbb-suite vi"):
         value.load(tmp_path / "missing.pt")
     junk = tmp_path / "junk.json"
@@ -67,10 +69,14 @@ def test_fit_recovers_a_smooth_function_and_round_trips(tmp_path):
     labels = 300 * np.sin(2 * obs[:, 0]) + 200 * obs[:, 1] * obs[:, 2] + 50 * obs[:, 5]
     model, metrics = value.fit_mlp(obs, labels, epochs=60, progress=False)
     assert metrics["test_r2"] > 0.97 and metrics["n_test"] == 600
-    meta = {"task": "car", "task_hash": task_lib.load("car").hash, "gamma": 0.998, "dt": 0.05, "source": "vi"}
+    car = task_lib.load("car")
+    meta = {"task": "car", "value_hash": car.value_hash, "task_toml": car.source, "gamma": 0.998, "dt": 0.05,
+            "source": "vi"}
     path = value.save_mlp(tmp_path / "vm.pt", model, meta)
     loaded = value.load(path, task="car", gamma=0.998)
     np.testing.assert_allclose(loaded.predict(obs[:50]), model.predict(obs[:50]), rtol=1e-6)
+    with pytest.raises(TypeError, match=r"\.predict\(obs\)"):
+        loaded(obs[:5])                                        # numpy in: says what to pass
     with pytest.raises(ValueError, match="needs 'source'"):
         value.save_mlp(tmp_path / "bad.pt", model, {k: v for k, v in meta.items() if k != "source"})
 
@@ -118,3 +124,26 @@ def test_successor_ranking_sees_order_not_scale():
     assert flipped["spearman_median"] == pytest.approx(-1.0) and flipped["best_action_agreement"] == 0.0
     with pytest.raises(ValueError, match="action_levels"):
         value.successor_ranking(grid, grid, task, states, action_levels=1)
+
+
+def test_artifacts_load_alone_for_any_variant_that_keeps_the_value_hash(tmp_path):
+    """An artifact records its resolved task: ``value.load(path)`` needs nothing else, and it is
+    valid for every variant that changes only the full system (v0 car, a heavier quadrotor)."""
+    for path in sorted(data_dir("baselines").glob("vm_*.pt")) + [VI_CAR]:
+        vm = value.load(path)
+        assert vm.task.value_hash == vm.metadata["value_hash"], path
+    vm = value.load(VM_CAR, task="car_v0", gamma=0.998)
+    assert vm.task.name == "car"
+    custom = task_lib.load("car", ["robot.base=wheels", "timing.max_steps=200"])
+    value.load(VM_CAR, task=custom)
+    value.load(VI_CAR, task=custom)
+    # an artifact fit on a variant loads back without task= and knows its variant
+    obs = np.random.default_rng(0).uniform(-1, 1, (500, 11)).astype(np.float32)
+    model, _ = value.fit_mlp(obs, obs[:, 0] * 100, epochs=2, progress=False)
+    moved = task_lib.load("car", ["obstacles[0].low=[-0.5, -0.5]"])
+    path = value.save_mlp(tmp_path / "vm.pt", model, {"task": moved.name, "value_hash": moved.value_hash,
+                                                      "task_toml": moved.source, "gamma": 0.998, "dt": 0.05,
+                                                      "source": "vi"})
+    assert value.load(path).task.obstacles[0].low.tolist() == [-0.5, -0.5]
+    with pytest.raises(ValueError, match="'value_hash'"):
+        value.load(path, task="car")

@@ -46,7 +46,7 @@ def _task_copy(tmp_path: Path, name: str, old: str, new: str) -> Path:
 def test_every_task_has_valid_vi_settings():
     for name in task_lib.available():
         s = vi.read_settings(name)
-        t = task_lib.load(name)
+        t = task_lib.load(name).reduced()          # the VI's actions span the reduced model's Delta
         assert s.grid.ndim == t.state_dim
         assert s.action_grid().shape == (s.action_size[0] * s.action_size[1], 2)
         assert np.all(s.action_grid() >= t.action_low) and np.all(s.action_grid() <= t.action_high)
@@ -62,7 +62,7 @@ def test_every_task_has_valid_vi_settings():
     ("size = [25, 25, 9]", "size = [25, 25]", "vi.grid.size"),                           # wrong length
     ("periodic = [false, false, true]", "periodic = [0, 0, 1]", "vi.grid.periodic"),     # not booleans
     ("mode = \"boltzmann\"", "mode = \"softmax\"", "vi.mode"),                             # bad choice
-    ("[vi.actions]              # 9 x 9 grid over the task's action range (v, omega in [-2, 2])\nsize = [9, 9]",
+    ("[vi.actions]              # 9 x 9 grid over the model's action range (v, omega in [-2, 2])\nsize = [9, 9]",
      "[vi.actions]\nsize = [9, 9]\nhigh = [3.0, 2.0]", "vi.actions.high"),                # beyond the task range
 ])
 def test_bad_vi_settings_name_file_and_field(tmp_path, old, new, field):
@@ -203,7 +203,8 @@ def test_artifact_roundtrip_and_mismatches(tmp_path, car, car_vi):
     for d in range(3):
         np.testing.assert_array_equal(loaded.axes[d], car_vi.axes[d])
     meta = loaded.metadata
-    assert meta["task"] == "car" and meta["task_hash"] == car.hash and meta["gamma"] == GAMMA
+    assert meta["task"] == "car" and meta["model_hash"] == car.model_hash and meta["gamma"] == GAMMA
+    assert task_lib.loads(meta["task_toml"]).hash == car.hash
     assert meta["dt"] == car.dt and meta["vi_dt"] == car_vi.settings.dt and meta["mode"] == "boltzmann"
     assert meta["grid"]["size"] == [25, 25, 9] and "version" in meta and meta["converged"]
     assert loaded.settings == car_vi.settings
@@ -211,12 +212,13 @@ def test_artifact_roundtrip_and_mismatches(tmp_path, car, car_vi):
     with pytest.raises(ValueError, match="'gamma'"):
         vi.load(path, car, 0.99)
     changed = task_lib.load(_task_copy(tmp_path, "car", "goal = 1000.0", "goal = 999.0"))
-    with pytest.raises(ValueError, match="'task_hash'"):
+    with pytest.raises(ValueError, match="'model_hash'"):
         vi.load(path, changed, GAMMA)
-    with pytest.raises(ValueError, match="'task'"):
+    with pytest.raises(ValueError, match="'model_hash'.*'car'"):
         vi.load(path, "quadrotor", GAMMA)
-    with pytest.raises(ValueError, match="'task_hash'"):
+    with pytest.raises(ValueError, match="'model_hash'"):
         vi.greedy_policy(loaded, changed)
+    vi.load(path, "car_v0", GAMMA)                 # the v0 car has the same reduced model and sets
 
 
 def test_cli_writes_a_loadable_artifact(tmp_path, car):

@@ -36,7 +36,7 @@ import mbb_suite
 from mbb_suite import envs, task as task_lib, value
 from mbb_suite._io import atomic_path, write_text
 from mbb_suite.paths import data_dir
-from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures
+from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures, initial_log_std
 
 PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap_rate", "collision_rate",
                    "vm_updated", "eval_return", "eval_success", "wall_time"]
@@ -45,6 +45,7 @@ PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap
 @dataclass
 class RunConfig:
     task: str
+    task_set: tuple[str, ...] = ()       # key=value overrides of the task file (a task variant)
     algo: str = "ppo"
     variant: str = "baseline"
     lam: float = 1.0
@@ -70,10 +71,19 @@ class RunConfig:
     @property
     def label(self) -> str:
         """``<out>/<task>/<cell>/seed<k>`` without loading the task (for reports)."""
-        return f"{self.out}/{Path(self.task).stem}/{self.cell}/seed{self.seed}"
+        variant = f"[{' '.join(self.task_set)}]" if self.task_set else ""
+        return f"{self.out}/{Path(self.task).stem}{variant}/{self.cell}/seed{self.seed}"
+
+    def load_task(self) -> task_lib.Task:
+        return task_lib.load(self.task, self.task_set)
 
     def run_dir(self) -> Path:
-        return Path(self.out) / task_lib.load(self.task).name / self.cell / f"seed{self.seed}"
+        return Path(self.out) / task_folder(self.load_task()) / self.cell / f"seed{self.seed}"
+
+
+def task_folder(task: task_lib.Task) -> str:
+    """A task's results folder: its name, plus the hash of the resolved task for a ``--set`` variant."""
+    return f"{task.name}-set-{task.hash[:8]}" if task.overrides else task.name
 
 
 def hyperparameters(algo: str, env_id: str) -> dict:
@@ -90,8 +100,14 @@ def _policy_kwargs(text: str) -> dict:
 
 
 def default_vm_path(task: task_lib.Task, variant: str, gamma: float = 0.998) -> Path:
-    """``baselines/vm_<vi|mpc>_<task>.pt`` (PPO's gamma 0.998), else ``..._gamma<g>.pt`` (TD3: 0.99)."""
+    """The shipped MLP V^M ``baselines/vm_<vi|mpc>_*.pt`` built for this task's value hash and ``gamma``
+    (so a variant that changes only the full system, e.g. ``car_v0`` or ``--set robot.mass=1.3``, uses
+    the same artifact); ``baselines/vm_<source>_<task>[_gamma<g>].pt`` (which may not exist) otherwise."""
     source = variant.split("-")[0]
+    for path in sorted(data_dir("baselines").glob(f"vm_{source}_*.pt")):
+        meta = value.read_metadata(path)
+        if meta.get("value_hash") == task.value_hash and math.isclose(float(meta.get("gamma", -1)), gamma):
+            return path
     suffix = "" if math.isclose(gamma, 0.998) else f"_gamma{gamma:g}"
     return data_dir("baselines") / f"vm_{source}_{task.name}{suffix}.pt"
 
@@ -110,6 +126,8 @@ def _sha256(path: Path) -> str:
 
 
 def _env_id(task: task_lib.Task) -> str:
+    """The registered id of the task (its hyper-parameters in ``baselines/<algo>.yml``); a custom task
+    takes its robot's v1 id."""
     ids = {"car": envs.ENV_IDS["car"], "quadrotor": envs.ENV_IDS["quadrotor"]}
     return envs.ENV_IDS.get(task.name, ids[task.robot.name])
 
@@ -247,7 +265,7 @@ def check_cell(cfg: RunConfig) -> None:
     path = run_dir / "config.json"
     if not path.exists():
         return
-    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(task_lib.load(cfg.task)))["n_timesteps"])
+    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(cfg.load_task()))["n_timesteps"])
     old = json.loads(path.read_text())
     if old.get("total_timesteps") != total or old.get("run", {}).get("overrides", {}) != json.loads(
             json.dumps(overrides, default=str)):
@@ -264,7 +282,7 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     hyper.pop("n_timesteps", None)
     policy = hyper.pop("policy")
     policy_kwargs = _policy_kwargs(hyper.pop("policy_kwargs", "dict()"))
-    policy_kwargs.update(features_extractor_class=TaskScaledFeatures, features_extractor_kwargs={"task": str(task.path)})
+    policy_kwargs.update(features_extractor_class=TaskScaledFeatures, features_extractor_kwargs={"task": task.source})
     vm = None
     if cfg.variant != "baseline":
         vm = value.load(cfg.vm or default_vm_path(task, cfg.variant, hyper["gamma"]), task=task, gamma=hyper["gamma"])
@@ -275,9 +293,14 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
             policy_kwargs["ghost_critic"] = cfg.ghost_critic
         policy_kwargs.update(optimizer_class=PerTensorClippedAdam,
                              optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
-        return MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
-                      max_grad_norm=math.inf, policy_kwargs=policy_kwargs,
-                      **{k: v for k, v in hyper.items() if k != "gae_lambda"}, **common)
+        policy_kwargs.pop("log_std_init", None)
+        model = MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
+                       max_grad_norm=math.inf, policy_kwargs=policy_kwargs,
+                       **{k: v for k, v in hyper.items() if k != "gae_lambda"}, **common)
+        # The initial policy's spread is the task's [action] init_std in physical units (D8), per action.
+        with torch.no_grad():
+            model.policy.log_std.copy_(torch.as_tensor(initial_log_std(task), dtype=torch.float32))
+        return model
     if cfg.algo == "td3":
         noise_type, noise_std = hyper.pop("noise_type", None), hyper.pop("noise_std", 0.1)
         if noise_type == "normal":
@@ -289,7 +312,7 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
 def train(cfg: RunConfig) -> Path:
     """Run (or resume, or skip if finished) one cell; returns its directory."""
     torch.set_num_threads(1)
-    task = task_lib.load(cfg.task)
+    task = cfg.load_task()
     run_dir = cfg.run_dir()
     hyper = hyperparameters(cfg.algo, _env_id(task))
     total = int(cfg.timesteps or hyper["n_timesteps"])
@@ -312,6 +335,7 @@ def train(cfg: RunConfig) -> Path:
     vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant, hyper["gamma"])) if cfg.variant != "baseline"
                          else None)
     config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
+              "task_overrides": list(task.overrides), "task_toml": task.source,
               "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
               "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
               "versions": {"mbb_suite": mbb_suite.__version__, "torch": torch.__version__,
@@ -335,6 +359,8 @@ def train(cfg: RunConfig) -> Path:
 def add_train_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train PPO/TD3 with or without V^M (one resumable cell)")
     p.add_argument("--task", required=True, help="task name or path to a .toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a task-file setting (repeatable), e.g. --set robot.mass=1.25")
     p.add_argument("--algo", choices=["ppo", "td3"], default="ppo")
     p.add_argument("--variant", default="baseline",
                    help="baseline | vi-fixed | vi-update | mpc-fixed | mpc-update (TD3: baseline | vi-fixed | mpc-fixed)")
@@ -349,7 +375,7 @@ def add_train_parser(subparsers) -> None:
 
 
 def _run_train(args) -> int:
-    cfg = RunConfig(task=args.task, algo=args.algo, variant=args.variant, lam=args.lam, seed=args.seed,
+    cfg = RunConfig(task=args.task, task_set=tuple(args.set), algo=args.algo, variant=args.variant, lam=args.lam, seed=args.seed,
                     timesteps=args.timesteps, out=args.out, vm=args.vm, eval_every=args.eval_every,
                     eval_episodes=args.eval_episodes)
     run_dir = train(cfg)

@@ -99,9 +99,10 @@ class PlanarQuadrotor:
         ])
 
 
-def from_task(task: "str | task_lib.Task"):
-    """The reduced model of a task's robot, with the task file's parameters."""
-    task = task_lib.load(task)
+def from_task(task: "str | task_lib.Task", matched: bool = False):
+    """The reduced model of a task's robot with the parameters of its ``[model]`` table, or with the
+    full system's (``[robot]``) when ``matched``."""
+    task = task_lib.load(task).reduced(matched=matched)
     if task.robot.name == "car":
         return DubinsCar()
     p = task.params

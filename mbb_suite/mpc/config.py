@@ -27,9 +27,14 @@ reads and checks them. Layout::
     arrival_margin = 10           # deadline = first plan step in Gamma_3 + this (-1: deadline = H)
     max_failures = 3              # failed warm steps in a row (plan replayed) before a cold full-H solve
     free_steps = 2                # no S~ / obstacle constraints on the steps s_0 fixes (see MPCPolicy)
+    horizon = 140                 # H of the policy's solves (default: mpc.horizon)
+    model = "appendix"            # plan with the reduced model ([model]) or "matched": the full system's
+                                  # parameters, action range, goal and obstacles ([robot], [action], ...)
+    [mpc.policy.state_bounds]     # optional: S~ of the policy's solves (e.g. the full system's collision margins)
 
-The terminal set Gamma_3 is the task's goal region (``[goal]``, DECISIONS D5: env, VI and MPC use the
-same sets); the input set Delta is the task's physical action range (``[action]``).
+The dataset generator (``mbb-suite mpc``) always solves the reduced model: the terminal set Gamma_3 is
+the model's goal (``[model.goal]``, default ``[goal]``), the input set Delta the model's action range
+(``[model.action]``), the obstacles the model's (``[[model.obstacles]]``) grown by ``obstacle_margin``.
 """
 
 from __future__ import annotations
@@ -53,6 +58,10 @@ class PolicyConfig:
     free_steps: int = 0
     arrival_margin: int | None = None
     max_failures: int = 3
+    model: str = "appendix"                  # "appendix" (the reduced model) or "matched" (the full system's)
+    horizon: int | None = None               # H of the policy's first solve (None: mpc.horizon)
+    state_low: np.ndarray | None = None      # S~ of the policy's solves (None: the problem's)
+    state_high: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -94,21 +103,7 @@ class MPCConfig:
         max_iter = r.integer("max_iter", 1000, positive=True)
         tol = r.number("tol", 1e-6, positive=True)
 
-        names = task.robot.state_names
-        low = np.full(len(names), -np.inf)
-        high = np.full(len(names), np.inf)
-        bounds = r.sub("state_bounds", required=False)
-        if bounds is not None:
-            for key in list(bounds.table):
-                if key not in names:
-                    raise bounds.error(key, f"unknown state name (value {bounds.table[key]!r}); "
-                                            f"the {task.robot.name} state is {list(names)}")
-                lo, hi = bounds.vector(key, 2)
-                if lo >= hi:
-                    raise bounds.error(key, f"expected [low, high] with low < high, got {[lo, hi]}")
-                i = names.index(key)
-                low[i], high[i] = lo, hi
-            bounds.done()
+        low, high = _state_bounds(r, task)
 
         policy = PolicyConfig()
         pol = r.sub("policy", required=False)
@@ -126,8 +121,18 @@ class MPCConfig:
                 raise pol.error("free_steps", f"must be in 0..min_horizon-1 = {min_horizon - 1}, got {free_steps}")
             arrival = pol.integer("arrival_margin", -1)
             max_failures = pol.integer("max_failures", 3, positive=True)
+            model = pol.string("model", "appendix")
+            if model not in ("appendix", "matched"):
+                raise pol.error("model", f"expected 'appendix' or 'matched', got {model!r}")
+            p_low = p_high = None
+            if "state_bounds" in pol.table:
+                p_low, p_high = _state_bounds(pol, task)
+            p_horizon = pol.integer("horizon", horizon, positive=True)
+            if p_horizon < min_horizon:
+                raise pol.error("horizon", f"must be >= mpc.policy.min_horizon = {min_horizon}, got {p_horizon}")
             policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps,
-                                  None if arrival < 0 else arrival, max_failures)
+                                  None if arrival < 0 else arrival, max_failures, model, horizon=p_horizon,
+                                  state_low=p_low, state_high=p_high)
             pol.done()
         r.done()
 
@@ -136,6 +141,38 @@ class MPCConfig:
         return cls(horizon=horizon, growth=growth, position_weight=q, action_weight=rr, reference=reference,
                    d_min=d_min, obstacle_margin=margin, state_low=low, state_high=high,
                    guess_waypoints=waypoints, guess_alternatives=alternatives, max_iter=max_iter, tol=tol, policy=policy)
+
+
+    def for_policy(self) -> "MPCConfig":
+        """The problem the receding-horizon policy solves: S~ replaced by ``[mpc.policy.state_bounds]``."""
+        from dataclasses import replace
+
+        config = replace(self, horizon=self.policy.horizon or self.horizon)
+        if self.policy.state_low is None:
+            return config
+        return replace(config, state_low=self.policy.state_low, state_high=self.policy.state_high)
+
+
+def _state_bounds(reader: _Reader, task: task_lib.Task) -> tuple[np.ndarray, np.ndarray]:
+    """``[... .state_bounds]``: [low, high] per state name; states not listed are free."""
+    names = task.robot.state_names
+    low = np.full(len(names), -np.inf)
+    high = np.full(len(names), np.inf)
+    bounds = reader.sub("state_bounds", required=False)
+    if bounds is not None:
+        for key in list(bounds.table):
+            if key not in names:
+                raise bounds.error(key, f"unknown state name (value {bounds.table[key]!r}); "
+                                        f"the {task.robot.name} state is {list(names)}")
+            lo, hi = bounds.vector(key, 2)
+            if lo >= hi:
+                raise bounds.error(key, f"expected [low, high] with low < high, got {[lo, hi]}")
+            i = names.index(key)
+            low[i], high[i] = lo, hi
+        bounds.done()
+    for arr in (low, high):
+        arr.flags.writeable = False
+    return low, high
 
 
 def _waypoints(reader: _Reader, key: str, value) -> np.ndarray:

@@ -89,9 +89,9 @@ def sample_starts(task: "str | task_lib.Task", n: int, seed: int, region: str = 
     are already terminal (D5 events: collision -- robot disc overlapping an obstacle or a wall --,
     tilt, goal, trap) and states problem (15) cannot start from (closer than ``d_min`` to an MPC
     obstacle box: the dual constraint holds at ``k = 0`` too). ``region="start"``: uniform over the
-    env's start box ``[start] low..high``.
+    env's start box ``[start] low..high``. Free space is the reduced model's (its obstacles).
     """
-    task = task_lib.load(task)
+    task = task_lib.load(task).reduced()
     rng = np.random.default_rng(seed)
     if region == "start":
         return rng.uniform(task.start_low, task.start_high, size=(n, task.state_dim))
@@ -133,8 +133,9 @@ def state_events(task: "str | task_lib.Task", states: np.ndarray, goal_tol: floa
     """D5 event of each state ``(..., state_dim)`` as a string array: the first of ``collision``
     (geometric: the position lies in an obstacle grown by the robot radius or outside the arena shrunk
     by it, ``Task.in_obstacle`` / ``Task.outside_arena``), ``tilt`` (``|angle| > limits.tilt_angle``),
-    ``goal`` (the task's goal set, up to ``goal_tol``), ``trap`` (the trap set), else ``none``."""
-    task = task_lib.load(task)
+    ``goal`` (the task's goal set, up to ``goal_tol``), ``trap`` (the trap set), else ``none``; the sets
+    are the reduced model's (``[model]``: Gamma_3 and its obstacles), the radius the full robot's."""
+    task = task_lib.load(task).reduced()
     s = np.asarray(states, dtype=float)
     p, angle = task.position(s), task.angle(s)
     radius = task.params["radius"]
@@ -168,7 +169,7 @@ def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: flo
     ``r_j + gamma V_{j+1}``; the trajectory is truncated after its first terminal state (no
     bootstrap at the horizon end). Returns ``(labels, events)`` of the kept rows ``0..t*``.
     """
-    task = task_lib.load(task)
+    task = task_lib.load(task).reduced()
     events = state_events(task, states, goal_tol)
     terminal = np.flatnonzero(events != "none")
     end = int(terminal[0]) + 1 if len(terminal) else len(events)
@@ -187,12 +188,12 @@ def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: flo
 _WORKER: dict = {}
 
 
-def _init_worker(task_path: str, task_hash: str) -> None:
+def _init_worker(task_source: str, task_hash: str) -> None:
     import mbb_suite  # noqa: F401  (MUJOCO_GL, env registration)
 
-    task = task_lib.load(task_path)
+    task = task_lib.load(task_source)      # the resolved task (extends and overrides applied)
     if task.hash != task_hash:
-        raise RuntimeError(f"{task_path} changed while the MPC dataset was being generated")
+        raise RuntimeError(f"the task changed while the MPC dataset was being generated")
     _WORKER.clear()
     _WORKER["task"] = task
 
@@ -315,7 +316,7 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
     workers = int(workers or os.cpu_count() or 1)
     config = MPCConfig.from_task(task)
     settings = _solver_settings(task)
-    manifest = {"format": PART_FORMAT, "task": task.name, "task_path": str(task.path), "task_hash": task.hash,
+    manifest = {"format": PART_FORMAT, "task": task.name, "task_path": str(task.path), "value_hash": task.value_hash,
                 "n": n, "seed": seed, "starts": start_source, "gamma": float(gamma), "chunk_size": chunk_size,
                 "solver": settings}
     parts = _parts_dir(out)
@@ -357,7 +358,7 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
     bar = tqdm(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", disable=not progress, smoothing=0.1)
     try:
         if workers == 1 or len(pending) <= 1:
-            _init_worker(str(task.path), task.hash)
+            _init_worker(task.source, task.hash)
             for k in pending:
                 write_part(k, _solve_chunk(chunks[k], starts[chunks[k]], gamma))
                 bar.update(len(chunks[k]))
@@ -367,7 +368,7 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
             with _single_threaded_children():
                 pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)),
                                            mp_context=multiprocessing.get_context("spawn"),
-                                           initializer=_init_worker, initargs=(str(task.path), task.hash))
+                                           initializer=_init_worker, initargs=(task.source, task.hash))
                 try:
                     futures = {pool.submit(_solve_chunk, chunks[k], starts[chunks[k]], gamma): k for k in pending}
                     for fut in as_completed(futures):
@@ -409,7 +410,8 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
     import mbb_suite
 
     metadata = {
-        "source": "mpc", "task": task.name, "task_hash": task.hash, "gamma": float(gamma), "dt": task.dt,
+        "source": "mpc", "task": task.name, "value_hash": task.value_hash, "model_hash": task.model_hash,
+        "task_toml": task.source, "gamma": float(gamma), "dt": task.dt,
         "horizon": horizon, "n": n, "seed": seed, "starts": start_source,
         "start_box": _jsonable(_sampling_box(task, config)) if start_source == "free" else None,
         "feasible_only": bool(feasible_only), "solver": settings, "counts": counts,
@@ -427,7 +429,7 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
         observations=cat["row_observations"][keep], labels=cat["row_labels"][keep],
         trajectory=cat["row_trajectory"][keep], step=cat["row_step"][keep],
         dropped_trajectory=cat["row_trajectory"][dropped], dropped_step=cat["row_step"][dropped],
-        task=np.array(task.name), task_hash=np.array(task.hash), dt=np.array(task.dt),
+        task=np.array(task.name), value_hash=np.array(task.value_hash), dt=np.array(task.dt),
         horizon=np.array(horizon), seed=np.array(seed), gamma=np.array(float(gamma)),
     )
     save_dataset(out, arrays, metadata)

@@ -16,12 +16,16 @@ _SOLVERS: dict[tuple, MPCSolver] = {}
 
 
 def get_solver(task: "str | task_lib.Task", horizon: int | None = None, max_iter: int | None = None,
-               warm_max_iter: int | None = None) -> MPCSolver:
-    """A cached :class:`MPCSolver` (building one takes ~0.5-1 s; it is reused across policies)."""
+               warm_max_iter: int | None = None, model: str = "appendix", policy: bool = False) -> MPCSolver:
+    """A cached :class:`MPCSolver` (building one takes ~0.5-1 s; it is reused across policies).
+    ``model``: plan with the reduced model or the ``matched`` full system; ``policy``: the problem of
+    the receding-horizon policy (``[mpc.policy.state_bounds]`` in place of S~)."""
     task = task_lib.load(task)
-    key = (str(task.path), task.hash, horizon, max_iter, warm_max_iter)
+    key = (task.hash, task.source, horizon, max_iter, warm_max_iter, model, policy)
     if key not in _SOLVERS:
-        _SOLVERS[key] = MPCSolver(task, horizon=horizon, max_iter=max_iter, warm_max_iter=warm_max_iter)
+        config = MPCConfig.from_task(task)
+        _SOLVERS[key] = MPCSolver(task, config=config.for_policy() if policy else config, horizon=horizon,
+                                  max_iter=max_iter, warm_max_iter=warm_max_iter, model=model)
     return _SOLVERS[key]
 
 
@@ -83,8 +87,10 @@ class MPCPolicy:
         self.replan_every = int(replan_every if replan_every is not None else config.replan_every)
         if self.replan_every < 1:
             raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
+        self.model = config.model
         self.solver = solver if solver is not None else get_solver(self.task, horizon=horizon,
-                                                                   warm_max_iter=warm_max_iter)
+                                                                   warm_max_iter=warm_max_iter,
+                                                                   model=config.model, policy=True)
         self.shrinking = config.shrinking if shrinking is None else bool(shrinking)
         self.min_horizon = min(int(min_horizon if min_horizon is not None else config.min_horizon),
                                self.solver.horizon)

@@ -88,8 +88,13 @@ class MPCSolver:
 
     def __init__(self, task: "str | task_lib.Task", config: MPCConfig | None = None, horizon: int | None = None,
                  max_iter: int | None = None, warm_max_iter: int | None = None,
-                 ipopt_options: dict | None = None, warm_ipopt_options: dict | None = None):
-        self.task = task_lib.load(task)
+                 ipopt_options: dict | None = None, warm_ipopt_options: dict | None = None,
+                 model: str = "appendix"):
+        if model not in ("appendix", "matched"):
+            raise ValueError(f"model must be 'appendix' (the reduced model) or 'matched', got {model!r}")
+        # The reduced model ([model]: parameters, Delta, Gamma_3, obstacles), or the full system's (matched).
+        self.task = task_lib.load(task).reduced(matched=model == "matched")
+        self.model_kind = model
         self.config = config if config is not None else MPCConfig.from_task(self.task)
         self.horizon = int(horizon if horizon is not None else self.config.horizon)
         if self.horizon < 1:

@@ -67,7 +67,9 @@ class TaskScaledFeatures(BaseFeaturesExtractor):
         return (observations - self.offset) / self.scale
 
 
-def initial_log_std(task: task_lib.Task, physical_std: float) -> np.ndarray:
-    """log of a per-dimension std in [-1, 1] action units that is ``physical_std`` in physical units."""
+def initial_log_std(task: task_lib.Task, physical_std=None) -> np.ndarray:
+    """log of the per-action std in Box(-1, 1) units that is ``physical_std`` (default: the task's
+    ``[action] init_std``) in physical units, whatever the action range."""
     half_range = 0.5 * (task.action_high - task.action_low)
-    return np.log(physical_std / half_range)
+    std = task.action_init_std if physical_std is None else physical_std
+    return np.log(np.asarray(std, dtype=float) / half_range)

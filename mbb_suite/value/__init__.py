@@ -10,8 +10,11 @@ numpy arrays through :meth:`ValueFunction.predict`, with its ``metadata``. Two f
   standardised full observation, trained on VI samples or labelled MPC states whose rays were
   rendered in MuJoCo at that pose.
 
-Given ``task`` (name, path or Task) or ``gamma``, a mismatch with the artifact raises ``ValueError``
-naming the field.
+Every artifact records the resolved task it was built for (``metadata["task_toml"]``), so
+``load(path)`` alone works for any task, custom or overridden. Given ``task`` (name, path or Task) or
+``gamma``, a mismatch raises ``ValueError`` naming the field: a grid is valid for every task with the
+same ``model_hash`` (reduced model and its sets, arena, rewards, dt), an MLP for every task with the
+same ``value_hash`` (that plus the scene its rays see), so ``car`` and ``car_v0`` share artifacts.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from mbb_suite import task as task_lib
 from mbb_suite._io import atomic_path
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
-__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "save_mlp", "check_metadata",
+__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "read_metadata", "save_mlp", "check_metadata",
            "sample_free_states", "render_observations", "successor_ranking"]
 
 
@@ -39,8 +42,20 @@ class ValueFunction(torch.nn.Module):
 
     @torch.no_grad()
     def predict(self, obs: np.ndarray) -> np.ndarray:
+        """Values ``(N,)`` (float64) of full observations ``(N, obs_dim)`` given as a numpy array."""
         obs = np.asarray(obs, dtype=np.float32)
         return self(torch.from_numpy(obs)).squeeze(-1).numpy().astype(np.float64)
+
+    def __call__(self, obs):
+        if not isinstance(obs, torch.Tensor):
+            raise TypeError(f"a V^M module takes a torch.Tensor (N, obs_dim); for a {type(obs).__name__} "
+                            f"call .predict(obs), which returns a numpy array (N,)")
+        return super().__call__(obs)
+
+    @property
+    def task(self) -> task_lib.Task:
+        """The resolved task this artifact was built for."""
+        return task_lib.loads(self.metadata["task_toml"], f"<task of V^M {self.metadata.get('task')}>")
 
 
 class GridValue(ValueFunction):
@@ -68,14 +83,17 @@ class _MLPArtifact(ValueFunction):
         return self.model(obs)
 
 
-def check_metadata(metadata: dict, source: str, task=None, gamma: float | None = None) -> None:
-    """Raise ``ValueError`` naming the field where an artifact disagrees with ``task`` / ``gamma``."""
+def check_metadata(metadata: dict, source: str, task=None, gamma: float | None = None,
+                   field: str = "value_hash") -> None:
+    """Raise ``ValueError`` naming the field where an artifact disagrees with ``task`` / ``gamma``
+    (``field``: ``value_hash`` for observation-based artifacts, ``model_hash`` for grids)."""
     if task is not None:
         task = task_lib.load(task)
-        for field, want in (("task", task.name), ("task_hash", task.hash)):
-            if metadata.get(field) != want:
-                raise ValueError(f"{source}: field '{field}': artifact has {metadata.get(field)!r}, "
-                                 f"expected {want!r} from {task.path}")
+        want = getattr(task, field)
+        if metadata.get(field) != want:
+            raise ValueError(f"{source}: field '{field}': artifact was built for task {metadata.get('task')!r} "
+                             f"with {field} {metadata.get(field)!r}, but {task.label} has {want!r} (its reduced "
+                             f"model, goal, obstacles, rewards or sensors differ: rebuild the artifact)")
     if gamma is not None and not math.isclose(float(metadata.get("gamma", math.nan)), float(gamma), abs_tol=1e-12):
         raise ValueError(f"{source}: field 'gamma': artifact has {metadata.get('gamma')!r}, expected {gamma!r} "
                          f"(V^M must be discounted like the RL objective, D6)")
@@ -83,7 +101,7 @@ def check_metadata(metadata: dict, source: str, task=None, gamma: float | None =
 
 def save_mlp(path: "str | Path", model: MLPValue, metadata: dict) -> Path:
     """Save an MLP V^M with its metadata (atomic)."""
-    for key in ("task", "task_hash", "gamma", "dt", "source"):
+    for key in ("task", "value_hash", "task_toml", "gamma", "dt", "source"):
         if key not in metadata:
             raise ValueError(f"V^M metadata needs {key!r}")
     payload = {"format": "mbb-suite/mlp-value/1", "obs_dim": model.obs_dim, "hidden": list(model.hidden),
@@ -93,20 +111,42 @@ def save_mlp(path: "str | Path", model: MLPValue, metadata: dict) -> Path:
     return Path(path)
 
 
+def read_metadata(path: "str | Path") -> dict:
+    """The metadata of a V^M artifact (``.npz`` grid or ``.pt`` MLP) without building it."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            if "metadata" not in data.files:
+                raise ValueError(f"{path}: field 'metadata': missing from the artifact")
+            return json.loads(str(data["metadata"]))
+    if path.suffix == ".pt":
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(payload, dict) or payload.get("format") != "mbb-suite/mlp-value/1":
+            raise ValueError(f"{path}: field 'format': not an mbb-suite MLP V^M artifact")
+        return payload["metadata"]
+    raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
+
+
+def _artifact_task(metadata: dict, path: Path, task) -> task_lib.Task:
+    if task is not None:
+        return task_lib.load(task)
+    if "task_toml" not in metadata:
+        raise ValueError(f"{path}: field 'task_toml': the artifact does not record its task; pass task=")
+    return task_lib.loads(metadata["task_toml"], f"<task recorded in {path}>")
+
+
 def load(path: "str | Path", task=None, gamma: float | None = None) -> ValueFunction:
-    """Load a V^M artifact (``.npz`` VI grid or ``.pt`` MLP) and check it against ``task``/``gamma``."""
+    """Load a V^M artifact (``.npz`` VI grid or ``.pt`` MLP) and check it against ``task``/``gamma``
+    (``task=None``: the task the artifact records)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"V^M artifact {path} not found (build it with `mbb-suite vi` / `mbb-suite fit`)")
     if path.suffix == ".npz":
         from mbb_suite import vi
 
-        with np.load(path, allow_pickle=False) as data:
-            if "metadata" not in data.files:
-                raise ValueError(f"{path}: field 'metadata': missing from the artifact")
-            metadata = json.loads(str(data["metadata"]))
-        check_metadata(metadata, str(path), task, gamma)
-        loaded = task_lib.load(task if task is not None else metadata["task"])
+        metadata = read_metadata(path)
+        check_metadata(metadata, str(path), task, gamma, field="model_hash")
+        loaded = _artifact_task(metadata, path, task)
         return GridValue(vi.load(path, loaded, gamma), loaded.obs_dim)
     if path.suffix == ".pt":
         payload = torch.load(path, map_location="cpu", weights_only=True)

@@ -63,7 +63,8 @@ def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, dat
     else:
         raise ValueError(f"unknown V^M source {source!r}, expected 'vi' or 'mpc'")
     model, metrics = fit_mlp(obs, labels, epochs=epochs, seed=seed, progress=progress)
-    metadata = {"task": task.name, "task_hash": task.hash, "gamma": gamma, "dt": task.dt, "source": source,
+    metadata = {"task": task.name, "value_hash": task.value_hash, "model_hash": task.model_hash,
+                "task_toml": task.source, "gamma": gamma, "dt": task.dt, "source": source,
                 "origin": str(origin_path), "origin_metadata": origin, "n_samples": int(len(labels)),
                 "fit": metrics, "seconds": round(time.time() - start, 1), "version": mbb_suite.__version__}
     out = Path(out or data_dir("baselines") / f"vm_{source}_{task.name}.pt")

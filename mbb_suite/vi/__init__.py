@@ -201,7 +201,7 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
     Unknown keys, wrong types or bad values raise :class:`~mbb_suite.task.TaskError` naming the file
     and the field, e.g. ``tasks/car.toml: field 'vi.grid.size': ...``.
     """
-    task = task_lib.load(task)
+    task = task_lib.load(task).reduced()     # the action grid spans the reduced model's action set
     top = task_lib.solver_table(task, "vi", "value iteration settings")
     dim = task.state_dim
 
@@ -230,8 +230,8 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
         raise act.error("high", f"must exceed low {a_low.tolist()}, got {a_high.tolist()}")
     for key, bad in (("low", np.any(a_low < task.action_low - 1e-12)), ("high", np.any(a_high > task.action_high + 1e-12))):
         if bad:
-            raise act.error(key, f"action grid [{a_low.tolist()}, {a_high.tolist()}] leaves the task's action "
-                                 f"range [{task.action_low.tolist()}, {task.action_high.tolist()}]")
+            raise act.error(key, f"action grid [{a_low.tolist()}, {a_high.tolist()}] leaves the model's action "
+                                 f"range [{task.action_low.tolist()}, {task.action_high.tolist()}] ([model.action])")
     act.done()
 
     dt = top.number("dt", positive=True)
@@ -402,7 +402,7 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
     ``settings`` default to the task's ``[vi]`` table; ``grid_size`` overrides its grid size and
     ``max_sweeps`` its sweep limit (if the limit is hit first, ``metadata["converged"]`` is False).
     """
-    task = task_lib.load(task)
+    task = task_lib.load(task).reduced()     # VI solves the reduced model ([model]), never the full system
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     if settings is None:
@@ -461,7 +461,7 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
 
     metadata = {
         "format_version": FORMAT_VERSION,
-        "task": task.name, "task_hash": task.hash, "task_path": str(task.path),
+        "task": task.name, "model_hash": task.model_hash, "task_path": str(task.path), "task_toml": task.source,
         "gamma": float(gamma), "dt": float(task.dt), "vi_dt": float(settings.dt),
         "discount_per_backup": float(discount), "mode": settings.mode,
         "state_names": list(task.robot.state_names), "grid": grid.to_dict(),
@@ -486,7 +486,7 @@ def _residual(values, free, shape, strides, periodic, coords, terminal, discount
 
 def bellman_residual(result: VIResult, task: "str | Path | task_lib.Task") -> float:
     """``max |T V − V|`` over the free nodes of a solution: one more synchronous backup."""
-    task = task_lib.load(task)
+    task = task_lib.load(task).reduced()
     _check(result.metadata, task, result.gamma, "<in memory>")
     settings = result.settings
     values = np.ascontiguousarray(result.values, dtype=float).ravel()
@@ -522,13 +522,13 @@ def save(result: VIResult, path: "str | Path") -> Path:
 
 
 def _check(metadata: dict, task: task_lib.Task, gamma: float | None, source: str) -> None:
-    if metadata.get("task") != task.name:
-        raise ValueError(f"{source}: field 'task': artifact is for task {metadata.get('task')!r}, "
-                         f"caller expects {task.name!r}")
-    if metadata.get("task_hash") != task.hash:
-        raise ValueError(f"{source}: field 'task_hash': artifact was solved for task hash "
-                         f"{metadata.get('task_hash')!r}, but {task.path} now hashes to {task.hash!r} "
-                         f"(the task file changed: re-run `mbb-suite vi --task {task.name}`)")
+    """A VI grid is valid for every task with its model hash (reduced model and its sets, arena,
+    rewards, tilt, dt): e.g. ``car`` and ``car_v0`` share one; a changed goal or model refuses it."""
+    if metadata.get("model_hash") != task.model_hash:
+        raise ValueError(f"{source}: field 'model_hash': artifact was solved for task {metadata.get('task')!r} "
+                         f"with model hash {metadata.get('model_hash')!r}, but {task.label} has "
+                         f"{task.model_hash!r} (its reduced model, goal, obstacles or rewards differ: "
+                         f"re-run `mbb-suite vi --task {task.name}`)")
     if gamma is not None and not math.isclose(float(metadata.get("gamma", math.nan)), float(gamma),
                                               rel_tol=0.0, abs_tol=1e-12):
         raise ValueError(f"{source}: field 'gamma': artifact has gamma={metadata.get('gamma')!r}, caller expects "
@@ -536,9 +536,9 @@ def _check(metadata: dict, task: task_lib.Task, gamma: float | None, source: str
 
 
 def load(path: "str | Path", task: "str | Path | task_lib.Task", gamma: float | None) -> VIResult:
-    """Load an artifact and check it against ``task`` (name and hash) and ``gamma``.
+    """Load an artifact and check it against ``task`` (its model hash) and ``gamma``.
 
-    Raises ``ValueError`` naming the field (``task``, ``task_hash``, ``gamma``, or a missing array)
+    Raises ``ValueError`` naming the field (``model_hash``, ``gamma``, or a missing array)
     when the artifact does not match. ``gamma=None`` skips the γ check (for inspection only).
     """
     path = Path(path)
@@ -573,15 +573,17 @@ def greedy_policy(result: VIResult, task: "str | Path | task_lib.Task", action_s
     with the event value or ``γ^(Δt/dt) V^M(s')`` exactly like a backup, and returns the best action
     mapped into the env's ``[-1, 1]^2`` (float32, shape ``(2,)`` or ``(B, 2)``).
     """
-    task = task_lib.load(task)
+    full = task_lib.load(task)
+    task = full.reduced()
     _check(result.metadata, task, result.gamma, "<VIResult>")
     settings = result.settings
     size = tuple(action_size) if action_size is not None else settings.policy_action_size
     dt = settings.policy_dt if dt is None else float(dt)
     substeps = settings.policy_substeps if substeps is None else int(substeps)
     actions = settings.action_grid(size)
-    normalised = ((actions - 0.5 * (task.action_high + task.action_low))
-                  / (0.5 * (task.action_high - task.action_low))).astype(np.float32)
+    # Model actions in the env's Box(-1, 1) (the full system's mapping; the env clips what it cannot do).
+    normalised = ((actions - 0.5 * (full.action_high + full.action_low))
+                  / (0.5 * (full.action_high - full.action_low))).clip(-1.0, 1.0).astype(np.float32)
     model = models.from_task(task)
     values = np.ascontiguousarray(result.values, dtype=float).ravel()
     shape, strides, periodic = result.grid.kernel_args()
