@@ -6,7 +6,8 @@ import pytest  # noqa: E402
 
 import mbb_suite  # noqa: E402,F401  (registers the envs)
 
-TASKS = ["car", "quadrotor", "trap_goal"]
+# Every task with a Gymnasium id: the v1 tasks (MBB/*-v1) and their v0 variants (MBB/*-v0).
+TASKS = ["car", "quadrotor", "trap_goal", "car_v0", "quadrotor_v0", "trap_goal_v0"]
 
 
 @pytest.fixture(params=TASKS)

@@ -1,4 +1,5 @@
-"""Invariants every task must satisfy (dm_control suite_test style), run over all three tasks."""
+"""Invariants every task must satisfy (dm_control suite_test style), run over all six tasks (the v1
+tasks car, quadrotor, trap_goal and their *_v0 variants); the collision rules and event orders."""
 
 import gymnasium as gym
 import numpy as np
@@ -9,6 +10,12 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import mbb_suite
 from mbb_suite import envs, task as task_lib
 from mbb_suite.paths import TASKS
+
+from conftest import TASKS as TASK_NAMES
+
+CAR_TASKS = [t for t in TASK_NAMES if t.startswith("car")]
+QUAD_TASKS = [t for t in TASK_NAMES if not t.startswith("car")]
+V0_TASKS = [t for t in TASK_NAMES if t.endswith("_v0")]
 
 
 def _rollout(env, seed, actions):
@@ -23,19 +30,47 @@ def _rollout(env, seed, actions):
 
 
 def test_registered_ids_and_module_prefix():
+    assert envs.ENV_IDS == {"car": "MBB/Car-v1", "quadrotor": "MBB/Quadrotor-v1", "trap_goal": "MBB/TrapGoal-v1",
+                            "car_v0": "MBB/Car-v0", "quadrotor_v0": "MBB/Quadrotor-v0",
+                            "trap_goal_v0": "MBB/TrapGoal-v0"}
     for name, env_id in envs.ENV_IDS.items():
         env = gym.make(env_id)
         assert env.unwrapped.task.name == name
         env.close()
-    env = gym.make("mbb_suite:MBB/Car-v0")
-    assert isinstance(env.unwrapped, envs.CarEnv)
+    for env_id, cls in (("mbb_suite:MBB/Car-v1", envs.CarEnv), ("mbb_suite:MBB/Car-v0", envs.CarEnv),
+                        ("mbb_suite:MBB/TrapGoal-v1", envs.TrapGoalEnv)):
+        assert type(gym.make(env_id).unwrapped) is cls
+    # an id takes any task file of its robot
+    assert gym.make("MBB/Car-v1", task="car_v0").unwrapped.task.options["base"] == "wheels"
 
 
-def test_custom_task_file(tmp_path):
+def test_v1_and_v0_full_systems():
+    """The ids build the systems their docstrings promise (scene assets and MuJoCo parameters)."""
+    car, car_v0 = envs.make("car"), envs.make("car_v0")
+    assert car.model.nq == 3 and car.model.nu == 3 and car.model.opt.timestep == 0.01   # slide x, y, yaw
+    assert car_v0.model.nq == 9 and car_v0.model.nu == 2 and car_v0.model.opt.timestep == 0.0025  # free + wheels
+    for name, mass, thrust in (("quadrotor", 1.52, [7.0, 10.0]), ("trap_goal", 1.52, [6.4, 9.0]),
+                               ("quadrotor_v0", 1.25, [5.0, 11.0]), ("trap_goal_v0", 1.25, [5.0, 11.0])):
+        m = envs.make(name).model
+        assert m.body_subtreemass[1] == pytest.approx(mass)
+        np.testing.assert_array_equal(m.actuator_ctrlrange, [thrust, thrust])
+
+
+@pytest.mark.parametrize("name", ["car", "quadrotor", "trap_goal"])
+def test_docstring_names_the_ids(name):
+    """The class docstring is the spec of both versions."""
+    doc = type(envs.make(name)).__doc__
+    for task_name, env_id in envs.ENV_IDS.items():
+        if task_name.startswith(name.split("_")[0]):
+            assert env_id in doc
+
+
+@pytest.mark.parametrize("env_id", ["MBB/Car-v1", "MBB/Car-v0"])
+def test_custom_task_file(tmp_path, env_id):
     text = (TASKS / "car.toml").read_text().replace("collision = -400.0", "collision = -7.0")
     path = tmp_path / "my_car.toml"
     path.write_text(text)
-    env = gym.make("MBB/Car-v0", task=str(path)).unwrapped
+    env = gym.make(env_id, task=str(path)).unwrapped
     env.reset(options={"state": [-1.0, 0.0, 0.0]})
     for _ in range(40):
         _, reward, terminated, _, info = env.step(np.array([1.0, 0.0]))
@@ -127,16 +162,17 @@ QUAD_POSES = [[3.75, 0.0, 2.0, 0.0, 0.0, 0.0], [-4.0, 1.0, 1.0, 0.0, 0.5, 0.0], 
               [1.5, 0.0, 3.0, 0.0, 1.2, 0.0], [-3.0, 0.0, 8.5, 0.0, -0.3, 0.0]]
 
 
+@pytest.mark.parametrize("task_name", CAR_TASKS)
 @pytest.mark.parametrize("pose", CAR_POSES)
-def test_car_rays_match_analytic_distances(pose):
-    env = envs.make("car")
+def test_car_rays_match_analytic_distances(task_name, pose):
+    env = envs.make(task_name)
     obs, _ = env.reset(options={"state": pose})
     angles = pose[2] + env.task.ray_angles
     expected = _expected_ranges(env.task, np.array(pose[:2]), angles, lambda a: np.array([np.cos(a), np.sin(a)]))
     np.testing.assert_allclose(obs[3:], expected, atol=1e-4)
 
 
-@pytest.mark.parametrize("task_name", ["quadrotor", "trap_goal"])
+@pytest.mark.parametrize("task_name", QUAD_TASKS)
 @pytest.mark.parametrize("pose", QUAD_POSES)
 def test_quadrotor_rays_match_analytic_distances(task_name, pose):
     env = envs.make(task_name)
@@ -152,32 +188,50 @@ def test_quadrotor_rays_match_analytic_distances(task_name, pose):
 
 # --- every event, reached by a scripted state and action -----------------------------------------
 
-def _hover_action(env, state, z_target=None):
-    """PD hover around the current (or a target) height; returns an action in [-1, 1]^2."""
+def _hover_action(env, state, z_target=None, phi_target=0.0):
+    """PD hover around the current (or a target) height and pitch; returns an action in [-1, 1]^2."""
     p, t = env.task.params, env.task
     _, vx, z, vz, phi, omega = state
     z_ref = z if z_target is None else z_target
     thrust = p["mass"] * (p["gravity"] + 4.0 * (z_ref - z) - 3.0 * vz) / np.cos(phi)
-    diff = p["inertia"] * (-20.0 * phi - 6.0 * omega) / p["arm_length"]
+    diff = p["inertia"] * (-20.0 * (phi - phi_target) - 6.0 * omega) / p["arm_length"]
     physical = np.array([0.5 * (thrust + diff), 0.5 * (thrust - diff)])
     mid, half = 0.5 * (t.action_high + t.action_low), 0.5 * (t.action_high - t.action_low)
     return np.clip((physical - mid) / half, -1, 1)
 
 
+def _standstill(env, state):
+    """The action of v = omega = 0 (v1's speed range is not symmetric: action 0 drives at 0.6 m/s)."""
+    t = env.task
+    return -(t.action_high + t.action_low) / (t.action_high - t.action_low)
+
+
+_CAR = {
+    "goal": ([3.5, 2.35, np.deg2rad(110)], lambda env, s: np.array([0.5, 0.0])),
+    "collision": ([-1.0, 0.0, 0.0], lambda env, s: np.array([1.0, 0.0])),
+    "timeout": ([-3.0, -3.0, 0.0], _standstill),
+}
+_QUAD_V0 = {
+    "goal": ([4.0, 0.0, 7.0, 1.0, 0.0, 0.0], lambda env, s: _hover_action(env, s, 8.8)),
+    "tilt": ([-3.5, 0.0, 3.0, 0.0, 1.2, 2.0], lambda env, s: np.array([1.0, -1.0])),
+    "timeout": ([-3.5, 0.0, 3.0, 0.0, 0.0, 0.0], _hover_action),
+}
+# v1: thrust [7, 10] N can brake a 1.52 kg climb by only 0.6 m/s^2, and the goal wants pitch >= 0: climb
+# slowly at a small pitch into the goal disc.
+_QUAD_V1_GOAL = ([3.6, 0.0, 7.2, 0.5, 0.0, 0.0], lambda env, s: _hover_action(env, s, 8.5, 0.25))
+_QUAD_COLLISION = ([0.0, 0.0, 3.0, 0.0, 0.0, 0.0], lambda env, s: np.array([-1.0, -1.0]))       # onto the pillar
+_TRAP_EXTRA = {
+    "collision": ([4.0, 0.0, 4.0, 0.0, 0.0, 0.0], lambda env, s: np.array([1.0, 1.0])),          # up into the shelf
+    "trap": ([-2.5, 0.0, 2.0, 0.0, 0.0, 0.0], lambda env, s: np.array([-1.0, -1.0])),
+    "timeout": ([2.0, 0.0, 3.0, 0.0, 0.0, 0.0], _hover_action),
+}
 SCENARIOS = {
-    # task, event, start state, policy(env, state) -> action
-    ("car", "goal"): ([3.5, 2.35, np.deg2rad(110)], lambda env, s: np.array([0.5, 0.0])),
-    ("car", "collision"): ([-1.0, 0.0, 0.0], lambda env, s: np.array([1.0, 0.0])),
-    ("car", "timeout"): ([-3.0, -3.0, 0.0], lambda env, s: np.array([0.0, 0.0])),
-    ("quadrotor", "goal"): ([4.0, 0.0, 7.0, 1.0, 0.0, 0.0], lambda env, s: _hover_action(env, s, 8.8)),
-    ("quadrotor", "collision"): ([0.0, 0.0, 3.0, 0.0, 0.0, 0.0], lambda env, s: np.array([-1.0, -1.0])),
-    ("quadrotor", "tilt"): ([-3.5, 0.0, 3.0, 0.0, 1.2, 2.0], lambda env, s: np.array([1.0, -1.0])),
-    ("quadrotor", "timeout"): ([-3.5, 0.0, 3.0, 0.0, 0.0, 0.0], _hover_action),
-    ("trap_goal", "goal"): ([4.0, 0.0, 7.0, 1.0, 0.0, 0.0], lambda env, s: _hover_action(env, s, 8.8)),
-    ("trap_goal", "collision"): ([4.0, 0.0, 4.0, 0.0, 0.0, 0.0], lambda env, s: np.array([1.0, 1.0])),
-    ("trap_goal", "tilt"): ([-3.5, 0.0, 3.0, 0.0, 1.2, 2.0], lambda env, s: np.array([1.0, -1.0])),
-    ("trap_goal", "trap"): ([-2.5, 0.0, 2.0, 0.0, 0.0, 0.0], lambda env, s: np.array([-1.0, -1.0])),
-    ("trap_goal", "timeout"): ([2.0, 0.0, 3.0, 0.0, 0.0, 0.0], _hover_action),
+    # task, event: start state, policy(env, state) -> action
+    **{(t, e): v for t in CAR_TASKS for e, v in _CAR.items()},
+    **{(t, e): v for t in ("quadrotor_v0", "trap_goal_v0") for e, v in _QUAD_V0.items()},
+    **{(t, e): v for t in ("quadrotor", "trap_goal") for e, v in {**_QUAD_V0, "goal": _QUAD_V1_GOAL}.items()},
+    **{(t, "collision"): _QUAD_COLLISION for t in ("quadrotor", "quadrotor_v0")},
+    **{(t, e): v for t in ("trap_goal", "trap_goal_v0") for e, v in _TRAP_EXTRA.items()},
 }
 
 
@@ -202,8 +256,9 @@ def test_event_is_reached_and_rewarded(task_name, event):
         env.step(np.zeros(2))
 
 
-def test_collision_comes_from_mujoco_contact():
-    env = envs.make("car")
+@pytest.mark.parametrize("task_name", CAR_TASKS)
+def test_collision_comes_from_mujoco_contact(task_name):
+    env = envs.make(task_name)
     env.reset(options={"state": [-1.0, 0.0, 0.0]})
     for _ in range(40):
         _, _, terminated, _, info = env.step(np.array([1.0, 0.0]))
@@ -213,11 +268,12 @@ def test_collision_comes_from_mujoco_contact():
     assert info["event"] == "collision" and abs(gap) < 0.03
 
 
+@pytest.mark.parametrize("task_name", CAR_TASKS)
 @pytest.mark.parametrize("theta", [0.0, 0.7, 2.5])
-def test_car_collides_exactly_at_its_footprint_radius(theta):
+def test_car_collides_exactly_at_its_footprint_radius(task_name, theta):
     """Whatever the heading, the chassis touches a hazard when the footprint disc (the task's radius)
     does: 1 mm clear of a cube face, a cube corner or a wall is free, 1 mm into it is a collision."""
-    env = envs.make("car")
+    env = envs.make(task_name)
     r, (lo, hi) = env.task.params["radius"], (env.task.obstacles[0].low, env.task.obstacles[0].high)
     wall = env.task.arena_low[0]
     diagonal = np.array([-1.0, -1.0]) / np.sqrt(2.0)
@@ -230,6 +286,191 @@ def test_car_collides_exactly_at_its_footprint_radius(theta):
             else:
                 with pytest.raises(ValueError, match="collision"):
                     env.reset(options={"state": state})
+
+
+# --- collision rules ------------------------------------------------------------------------------
+
+def _hover(env):
+    """The action of thrust m g / 2 per motor (exact hover at phi = 0)."""
+    t, p = env.task, env.task.params
+    hover = 0.5 * p["mass"] * p["gravity"]
+    return (hover - 0.5 * (t.action_high + t.action_low)) / (0.5 * (t.action_high - t.action_low))
+
+
+def _one_step(env, state, action=None):
+    """``(event, reward)`` of one step from ``state`` at rest (default action: hover)."""
+    env.reset(options={"state": state})
+    _, reward, terminated, _, info = env.step(_hover(env) if action is None else action)
+    assert terminated == (info["event"] != "none")
+    return info["event"], reward
+
+
+# The reference's margins, written out (tasks/quadrotor.toml and trap_goal.toml): walls x = -+4.9 - -+0.5,
+# ground z = 0 + 0.6, ceiling z = 9.75 - 0.5, obstacles grown by 0.55 m.
+INFLATED_LIMITS = {"x_low": -4.4, "x_high": 4.4, "z_low": 0.6, "z_high": 9.25, "obstacle": 0.55}
+
+
+def test_inflated_centre_settings_are_the_reference_rule():
+    for name in ("quadrotor", "trap_goal"):
+        rule = task_lib.load(name).collision
+        assert rule.mode == "inflated-centre" and rule.obstacle_margin == INFLATED_LIMITS["obstacle"]
+        t = task_lib.load(name)
+        lim = (t.arena_low[0] + rule.arena_margin[0], t.arena_high[0] - rule.arena_margin[1],
+               t.arena_low[1] + rule.arena_margin[2], t.arena_high[1] - rule.arena_margin[3])
+        np.testing.assert_allclose(lim, [INFLATED_LIMITS[k] for k in ("x_low", "x_high", "z_low", "z_high")])
+    for name in V0_TASKS:
+        assert task_lib.load(name).collision.mode == "contact"
+
+
+EPS = 1e-6
+
+
+def _sides(limits=INFLATED_LIMITS):
+    """(name, inside state, outside state) at each arena side: the walls, the ground and the ceiling."""
+    return [
+        ("wall_low", [limits["x_low"] - EPS, 0, 3.0, 0, 0, 0], [limits["x_low"] + EPS, 0, 3.0, 0, 0, 0]),
+        ("wall_low_exact", [limits["x_low"], 0, 3.0, 0, 0, 0], None),   # closed set: exactly at the margin
+        ("wall_high", [limits["x_high"] + EPS, 0, 3.0, 0, 0, 0], [limits["x_high"] - EPS, 0, 3.0, 0, 0, 0]),
+        ("wall_high_exact", [limits["x_high"], 0, 3.0, 0, 0, 0], None),
+        ("ground", [-3.5, 0, limits["z_low"] - EPS, 0, 0, 0], [-3.5, 0, limits["z_low"] + EPS, 0, 0, 0]),
+        ("ceiling", [-3.5, 0, limits["z_high"] + EPS, 0, 0, 0], [-3.5, 0, limits["z_high"] - EPS, 0, 0, 0]),
+    ]
+
+
+@pytest.mark.parametrize("task_name", ["quadrotor", "trap_goal"])
+def test_inflated_centre_fires_exactly_at_the_arena_margins(task_name):
+    """1 um inside a side's margin (or exactly on it) collides after a hovering step; 1 um outside
+    does not. The robot's half-span 0.46 m is inside every margin: no MuJoCo contact is involved."""
+    env = envs.make(task_name)
+    for name, inside, outside in _sides():
+        if task_name == "trap_goal" and name == "ground":
+            inside[0] = outside[0] = 2.5             # clear of the trap (x <= 0) at z ~ 0.6
+        assert _one_step(env, inside) == ("collision", -400.0), name
+        assert env.data.ncon == 0, name
+        if outside is not None:
+            assert _one_step(env, outside)[0] == "none", name
+
+
+@pytest.mark.parametrize("task_name", ["quadrotor", "trap_goal"])
+def test_inflated_centre_fires_exactly_at_the_obstacle_margin(task_name):
+    """Every obstacle grown by 0.55 m (as ``task.in_obstacle``): 1 um inside each face and the square
+    corner collides, 1 um outside does not."""
+    env = envs.make(task_name)
+    t, m = env.task, INFLATED_LIMITS["obstacle"]
+    for box in t.obstacles:
+        (lx, lz), (hx, hz) = box.low - m, box.high + m
+        cx, cz = 0.5 * (box.low + box.high)
+        probes = [((lx, cz), (-1, 0)), ((hx, cz), (1, 0)), ((cx, lz), (0, -1)), ((cx, hz), (0, 1)),
+                  ((lx, lz), (-1, -1))]
+        for (px, pz), (dx, dz) in probes:
+            for sign, expected in ((-1, "collision"), (1, "none")):
+                x, z = px + sign * EPS * dx, pz + sign * EPS * dz
+                if not (t.arena_low[0] + 0.5 < x < t.arena_high[0] - 0.5 and 0.6 < z < t.arena_high[1] - 0.5):
+                    continue                              # this face lies in the arena margin
+                others = [b for b in t.obstacles if b is not box]
+                if any(b.contains(np.array([x, z]), m) for b in others) or \
+                        (t.trap is not None and t.trap.contains(np.array([x, z]), 0.0)) or \
+                        t.goal.contains(np.array([x, z]), 0.0):
+                    continue
+                assert t.in_obstacle(np.array([x, z]), m) == (expected == "collision")
+                assert _one_step(env, [x, 0, z, 0, 0, 0])[0] == expected, (box.name, px, pz, sign)
+            if dx and t.arena_low[0] + 0.5 < px < t.arena_high[0] - 0.5 and dz == 0:
+                # exactly on a side face (hovering keeps x exact): the grown box is a closed set
+                assert _one_step(env, [px, 0, pz, 0, 0, 0])[0] == "collision", (box.name, px)
+
+
+@pytest.mark.parametrize("task_name", ["quadrotor", "trap_goal"])
+def test_inflated_centre_still_counts_a_contact(task_name):
+    """With the margins set to 0 the centre rule never fires before the robot touches: a contact of
+    a rotor with the wall during the step is the collision (the step stops there, centre still clear)."""
+    env = envs.make(task_lib.load(task_name, ["collision.obstacle_margin=0.0", "collision.arena_margin=[0, 0, 0, 0]"]))
+    assert env.task.collision.mode == "inflated-centre"
+    event, reward = _one_step(env, [4.9 - 0.47, 0, 3.0, 0, 0, 0])
+    assert event == "none"
+    env.reset(options={"state": [4.9 - 0.47, 2.0, 3.0, 0, 0, 0]})      # 1 cm from the wall at 2 m/s
+    _, reward, terminated, _, info = env.step(_hover(env))
+    assert info["event"] == "collision" and reward == -400.0 and terminated
+    # the step stopped at the touch (a full step would reach x = 4.53), the centre 0.45 m from the wall
+    assert 4.9 - 0.47 < info["state"][0] < 4.9 - 0.44
+
+
+def test_inflated_centre_matches_the_rule_on_random_flights():
+    """On random v1 flights a step is a collision exactly when its final centre is within the margins
+    (the rule, computed here from the reference's numbers; the half-span 0.46 m means a contact always
+    comes with it)."""
+    lim = INFLATED_LIMITS
+    for name in ("quadrotor", "trap_goal"):
+        env = envs.make(name)
+        t = env.task
+        env.action_space.seed(1)
+        env.reset(seed=1)
+        collisions = 0
+        for _ in range(1500):
+            _, _, terminated, _, info = env.step(env.action_space.sample())
+            x, z = info["state"][0], info["state"][2]
+            rule = bool(x <= lim["x_low"] or x >= lim["x_high"] or z <= lim["z_low"] or z >= lim["z_high"]
+                        or t.in_obstacle(np.array([x, z]), lim["obstacle"]))
+            if info["event"] in ("none", "collision"):
+                assert (info["event"] == "collision") == rule, info
+            collisions += info["event"] == "collision"
+            if terminated:
+                env.reset()
+        assert collisions >= 5
+
+
+# --- event resolution ------------------------------------------------------------------------------
+
+def _trap_goal(resolution, *overrides):
+    return envs.make(task_lib.load("trap_goal", [f"events.resolution={resolution}", *overrides]))
+
+
+# state (at rest, hovering one step) -> event under "assignment" and under "exclusive", on the v1 Trap-Goal
+# geometry: collision by the ground/wall/ceiling margins, trap x <= 0 and z <= 1, goal disc r = 1 at (4, 9).
+ORDER_CASES = {
+    "trap + ground margin": ([-2.5, 0, 0.55, 0, 0, 0], (), "trap", "collision"),
+    "trap + wall margin": ([-4.42, 0, 0.8, 0, 0, 0], (), "trap", "collision"),
+    "goal + ceiling margin": ([4.0, 0, 9.3, 0, 0.2, 0], (), "goal", "collision"),
+    "goal + wall margin": ([4.42, 0, 8.5, 0, 0.2, 0], (), "goal", "collision"),
+    "tilt + collision": ([-3.0, 0, 0.55, 0, 1.45, 0], (), "tilt", "collision"),
+    "tilt + goal": ([4.0, 0, 8.6, 0, 1.45, 0], ("goal.angle_tolerance=3.0",), "tilt", "tilt"),
+    "limit + goal": ([4.0, 0, 8.6, 0, 0.2, 0], ("timing.max_steps=1",), "timeout", "goal"),
+    "limit + trap + collision": ([-2.5, 0, 0.55, 0, 0, 0], ("timing.max_steps=1",), "timeout", "collision"),
+    "limit + tilt": ([-3.0, 0, 3.0, 0, 1.45, 0], ("timing.max_steps=1",), "timeout", "tilt"),
+    "limit alone": ([-3.0, 0, 3.0, 0, 0, 0], ("timing.max_steps=1",), "timeout", "timeout"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ORDER_CASES))
+@pytest.mark.parametrize("resolution", ["assignment", "exclusive"])
+def test_event_resolution_order(case, resolution):
+    """assignment (the reference Trap-Goal): collision < goal / trap < tilt < step limit, the last
+    assignment wins; exclusive: collision, tilt, goal, trap, timeout, the first wins. The reward is
+    the winning event's."""
+    state, overrides, assigned, exclusive = ORDER_CASES[case]
+    env = _trap_goal(resolution, *overrides)
+    expected = assigned if resolution == "assignment" else exclusive
+    assert _one_step(env, state) == (expected, env.task.rewards[expected])
+
+
+def test_trap_goal_v1_pays_the_reference_rewards():
+    """The shipped v1 task: a step both trap and collision pays +100, the step limit pays -1000 over a
+    goal; the v0 variants resolve exclusively."""
+    t = task_lib.load("trap_goal")
+    assert t.event_resolution == "assignment"
+    assert t.rewards == {"goal": 1000.0, "collision": -400.0, "tilt": -800.0, "trap": 100.0, "timeout": -1000.0}
+    env = envs.make("trap_goal")
+    assert _one_step(env, [-2.5, 0, 0.55, 0, 0, 0]) == ("trap", 100.0)
+    for name in ["car", "quadrotor", *V0_TASKS]:
+        assert task_lib.load(name).event_resolution == "exclusive"
+
+
+def test_trap_goal_v0_contact_in_the_trap_is_a_collision():
+    """v0 (exclusive, contact): falling onto the ground inside the trap region is a collision (-400)."""
+    env = envs.make("trap_goal_v0")
+    env.reset(options={"state": [-2.5, 0.0, 0.1, -2.0, 0.0, 0.0]})
+    _, reward, terminated, _, info = env.step(np.array([-1.0, -1.0]))
+    assert info["event"] == "collision" and reward == -400.0 and terminated
+    assert env.task.trap.contains(info["state"][[0, 2]], info["state"][4])
 
 
 # --- bad input ------------------------------------------------------------------------------------
@@ -252,12 +493,13 @@ def test_out_of_range_actions_are_clipped(task_name):
     np.testing.assert_array_equal(obs_a, obs_b)
 
 
+_BAD_QUAD = {"collision": [-2.0, 0.0, 5.0, 0.0, 0.0, 0.0], "outside": [0.0, 0.0, 12.0, 0.0, 0.0, 0.0],
+             "shape": [0.0, 0.0, 0.0]}
+_BAD_TRAP = {"collision": [4.0, 0.0, 6.0, 0.0, 0.0, 0.0], "outside": [-6.0, 0.0, 3.0, 0.0, 0.0, 0.0],
+             "shape": [0.0] * 7}
 BAD_STATES = {
-    "car": {"collision": [0.0, 0.0, 0.0], "outside": [5.5, 0.0, 0.0], "shape": [0.0, 0.0]},
-    "quadrotor": {"collision": [-2.0, 0.0, 5.0, 0.0, 0.0, 0.0], "outside": [0.0, 0.0, 12.0, 0.0, 0.0, 0.0],
-                  "shape": [0.0, 0.0, 0.0]},
-    "trap_goal": {"collision": [4.0, 0.0, 6.0, 0.0, 0.0, 0.0], "outside": [-6.0, 0.0, 3.0, 0.0, 0.0, 0.0],
-                  "shape": [0.0] * 7},
+    **{t: {"collision": [0.0, 0.0, 0.0], "outside": [5.5, 0.0, 0.0], "shape": [0.0, 0.0]} for t in CAR_TASKS},
+    "quadrotor": _BAD_QUAD, "quadrotor_v0": _BAD_QUAD, "trap_goal": _BAD_TRAP, "trap_goal_v0": _BAD_TRAP,
 }
 
 
