@@ -288,6 +288,35 @@ def test_car_collides_exactly_at_its_footprint_radius(task_name, theta):
                     env.reset(options={"state": state})
 
 
+# Recorded with the env of commit c8dbaa4 (before the v1 systems): 60 seeded random steps of each v0 task.
+V0_GOLDEN = {
+    "car_v0": ([0.4140420258, -3.2872838974, 0.4943605661, 2.0852994919, 3.4270727634, 4.5124650002,
+                4.6967511177, 3.0515515804, 9.2771167755, 8.2287664413, 8.5648241043], []),
+    "quadrotor_v0": ([3.0903232098, -4.6543312073, 2.8676712513, 0.8735323548, -1.26463902, -0.4296585917,
+                      3.8498623371, 3.2601418495, 8.1303329468, 8.0708713531, 4.8648514748, 9.6324882507,
+                      1.5334219933, 1.3924090862], [(16, "collision", -400.0), (41, "collision", -400.0)]),
+    "trap_goal_v0": ([-0.5347810388, -0.2396141142, 3.9256570339, 0.7044993639, 0.0539797805, 1.7620229721,
+                      4.9169344902, 6.3014054298, 6.4315476418, 5.860265255, 5.9635214806, 6.8058037758,
+                      7.1047253609, 5.0116782188], [(23, "tilt", -800.0), (53, "tilt", -800.0)]),
+}
+
+
+@pytest.mark.parametrize("task_name", sorted(V0_GOLDEN))
+def test_v0_tasks_behave_as_before(task_name):
+    env = envs.make(task_name)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    events = []
+    for k in range(60):
+        obs, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 2))
+        if terminated:
+            events.append((k, info["event"], reward))
+            obs, _ = env.reset(seed=k)
+    expected_obs, expected_events = V0_GOLDEN[task_name]
+    np.testing.assert_allclose(obs, expected_obs, atol=1e-5)
+    assert events == expected_events
+
+
 # --- collision rules ------------------------------------------------------------------------------
 
 def _hover(env):
