@@ -6,8 +6,9 @@ A registry of named benchmarks. Each is a function ``fn(opts) -> dict`` register
 missed target prints ``MISS`` but never fails the process (the exit status is non-zero only when a
 benchmark itself crashes or an unknown name is asked for).
 
-Benchmarks: ``env`` (env steps/s), ``car-physics-step`` (the car at coarser MuJoCo steps: speed
-against HalfCheetah-v5 and drift from the default step), ``vi`` (value-iteration solve times; ``--vi-quick`` only the car
+Benchmarks: ``env`` (env steps/s of the six tasks against the physics-only cost of the same model;
+HalfCheetah-v5 as a reference number), ``car-physics-step`` (the v1 and v0 cars at other MuJoCo steps:
+speed and drift from the finest step), ``vi`` (value-iteration solve times; ``--vi-quick`` only the car
 default grid, ``--vi-no-quadrotor`` skips the 6-D solve) and ``ppo`` (seconds per 1K car env steps of
 MBB-PPO vs plain SB3 PPO vs our baseline arm, one torch thread; ``--ppo-iters`` iterations per repeat).
 ``vi`` and ``ppo`` time whole solves / PPO iterations (interleaved repeats, best-of) instead of
@@ -153,8 +154,10 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 # --- env benchmark --------------------------------------------------------------------------------
 
-ENV_TARGET_PHYSICS_RATIO = 0.5     # env steps/s >= 0.5 x physics-only steps/s (Python overhead <= physics)
-ENV_TARGET_CHEETAH_RATIO = 2.0     # gym.make'd car steps/s >= 2 x HalfCheetah-v5 steps/s
+# Target (design decision D10): every task's env steps/s >= 0.7 x the physics-only steps/s of the same
+# model (frame_skip x mj_step + one mj_multiRay): the env's Python costs at most 3/7 of its physics. The
+# earlier "car env >= 2 x HalfCheetah-v5" target is retired (D10): HalfCheetah-v5 is a reference number.
+ENV_TARGET_PHYSICS_RATIO = 0.7
 
 
 def _env_loop(name: str, env, seed: int) -> Loop:
@@ -293,7 +296,7 @@ def _make_half_cheetah():
     return None, "HalfCheetah-v5 could not be made"
 
 
-@benchmark("env", "env steps/s (unwrapped, gym.make) vs physics-only cost and HalfCheetah-v5")
+@benchmark("env", "env steps/s of every task (unwrapped, gym.make) vs the physics-only cost of its model")
 def _bench_env(opts: Options) -> dict:
     import gymnasium as gym
     import mujoco
@@ -322,37 +325,43 @@ def _bench_env(opts: Options) -> dict:
     result: dict[str, Any] = {"timing": rates, "tasks": {}, "half_cheetah_note": cheetah_note,
                               "half_cheetah_steps_per_s": cheetah_rate,
                               "half_cheetah_physics_steps_per_s": best.get("HalfCheetah-v5/physics"),
-                              "targets": {"env_over_physics": ENV_TARGET_PHYSICS_RATIO,
-                                          "car_over_half_cheetah": ENV_TARGET_CHEETAH_RATIO}}
+                              "targets": {"env_over_physics": ENV_TARGET_PHYSICS_RATIO}}
     rows = []
     for task, raw in zip(tasks, keep[0::3]):
         u, g, p = best[f"{task}/unwrapped"], best[f"{task}/gym.make"], best[f"{task}/physics"]
-        r = {"frame_skip": raw._frame_skip, "physics_timestep": float(raw.model.opt.timestep),
+        r = {"env_id": envs.ENV_IDS[task], "frame_skip": raw._frame_skip,
+             "physics_timestep": float(raw.model.opt.timestep),
              "unwrapped_steps_per_s": u, "gym_make_steps_per_s": g, "physics_steps_per_s": p,
              "unwrapped_over_physics": u / p, "gym_make_over_physics": g / p,
              "overhead_us_per_step": 1e6 * (1 / g - 1 / p),
              "resets_per_1k_steps": rates[f"{task}/gym.make"]["resets_per_1k"],
              "over_half_cheetah": g / cheetah_rate if cheetah_rate else None}
+        r["pass"] = min(r["unwrapped_over_physics"], r["gym_make_over_physics"]) >= ENV_TARGET_PHYSICS_RATIO
         result["tasks"][task] = r
-        rows.append([task, str(r["frame_skip"]), _fmt_rate(u), _fmt_rate(g), _fmt_rate(p),
+        rows.append([r["env_id"], str(r["frame_skip"]), f"{1e3 * r['physics_timestep']:g}", _fmt_rate(u),
+                     _fmt_rate(g), _fmt_rate(p),
                      _verdict(r["unwrapped_over_physics"], ENV_TARGET_PHYSICS_RATIO),
                      _verdict(r["gym_make_over_physics"], ENV_TARGET_PHYSICS_RATIO),
-                     f"{r['overhead_us_per_step']:.0f}", f"{r['resets_per_1k_steps']:.1f}",
-                     _verdict(r["over_half_cheetah"], ENV_TARGET_CHEETAH_RATIO) if task == "car"
-                     else (f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a")])
+                     f"{r['overhead_us_per_step']:.1f}", f"{r['resets_per_1k_steps']:.1f}",
+                     f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a"])
     if cheetah_rate:
         cp = best["HalfCheetah-v5/physics"]
-        rows.append(["HalfCheetah-v5", str(cheetah.unwrapped.frame_skip), "-", _fmt_rate(cheetah_rate),
-                     _fmt_rate(cp), "-", f"{cheetah_rate / cp:.2f}", f"{1e6 * (1 / cheetah_rate - 1 / cp):.0f}",
+        rows.append(["HalfCheetah-v5", str(cheetah.unwrapped.frame_skip), f"{1e3 * cheetah.unwrapped.model.opt.timestep:g}",
+                     "-", _fmt_rate(cheetah_rate), _fmt_rate(cp), "-", f"{cheetah_rate / cp:.2f} (ref)",
+                     f"{1e6 * (1 / cheetah_rate - 1 / cp):.1f}",
                      f"{rates['HalfCheetah-v5/gym.make']['resets_per_1k']:.1f}", "1.00"])
+    result["pass"] = all(r["pass"] for r in result["tasks"].values())
     print(f"env steps/s, best of {opts.repeats} x ~{opts.seconds:g} s (random actions; resets on termination are "
           f"inside the timed loop, as in training; mujoco {mujoco.__version__}, gymnasium {gym.__version__})")
-    print(_table(["task", "fskip", "unwrapped/s", "gym.make/s", "physics/s",
+    print(_table(["env", "fskip", "step_ms", "unwrapped/s", "gym.make/s", "physics/s",
                   f"unwr/phys>={ENV_TARGET_PHYSICS_RATIO}", f"gym/phys>={ENV_TARGET_PHYSICS_RATIO}",
-                  "overhead_us", "resets/1k", f"vs_cheetah>={ENV_TARGET_CHEETAH_RATIO:g}"], rows))
+                  "overhead_us", "resets/1k", "vs_cheetah"], rows))
     print("physics/s = frame_skip x mj_step + 1 mj_multiRay (8 rays) on the env's own model "
           "(HalfCheetah: 5 x mj_step + mj_rnePostConstraint); overhead_us = 1/gym.make - 1/physics; "
-          "vs_cheetah = gym.make steps/s over HalfCheetah-v5's")
+          "vs_cheetah = gym.make steps/s over HalfCheetah-v5's (a reference number, no target: D10)")
+    failed = [r["env_id"] for r in result["tasks"].values() if not r["pass"]]
+    print(f"target env/physics >= {ENV_TARGET_PHYSICS_RATIO} for every task (unwrapped and gym.make): "
+          + ("PASS" if not failed else f"MISS ({', '.join(failed)})"))
     _report_notes(result, rates, cheetah_note)
     for env in keep + ([cheetah] if cheetah is not None else []):
         env.close()
@@ -361,32 +370,27 @@ def _bench_env(opts: Options) -> dict:
 
 # --- car physics step ------------------------------------------------------------------------------
 
-CAR_PHYSICS_STEPS = (0.0025, 0.005, 0.01, 0.025, 0.05)   # s; the task's default is the first
+# s; per car task, the first (finest) step is the drift reference. The tasks' own steps: car (v1,
+# velocity base) 10 ms, car_v0 (wheel contacts) 2.5 ms.
+CAR_PHYSICS_STEPS = {"car": (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05),
+                     "car_v0": (0.0025, 0.005, 0.01, 0.025, 0.05)}
 
 
-def _car_with_physics_step(timestep: float, directory: str):
-    """The car env with ``[timing] physics_timestep`` replaced (a copy of ``tasks/car.toml``)."""
-    import pathlib
-    import re
+def _car_with_physics_step(task_name: str, timestep: float):
+    """The car env of ``task_name`` with ``[timing] physics_timestep`` overridden."""
+    from mbb_suite import envs, task as task_lib
 
-    from mbb_suite import envs
-    from mbb_suite.paths import TASKS
-
-    text, n = re.subn(r"(?m)^physics_timestep = \S+", f"physics_timestep = {timestep!r}",
-                      (TASKS / "car.toml").read_text())
-    if n != 1:
-        raise RuntimeError("tasks/car.toml: expected one 'physics_timestep = ...' line")
-    path = pathlib.Path(directory) / f"car_{timestep:g}.toml"
-    path.write_text(text)
-    return envs.make(str(path))
+    return envs.make(task_lib.load(task_name, [f"timing.physics_timestep={timestep!r}"]))
 
 
 def _car_open_loop(env, seed: int, n_sequences: int = 16, seconds: float = 1.5):
     """Final (x, y) of piecewise-constant random command sequences from fixed starts, and the largest
-    chassis height change (hopping / sinking into the floor) seen on the way."""
+    chassis height change (hopping / sinking into the floor; None for the velocity base, whose height
+    is fixed) seen on the way."""
     rng = np.random.default_rng(seed)
     starts = ([-3.5, -3.5, 0.8], [-1.0, -1.0, 0.0], [-3.0, 3.0, -1.0], [3.0, -3.0, 2.0])
     steps = round(seconds / env.task.dt)
+    free_joint = env.task.options["base"] == "wheels"          # qpos[2] is the chassis height
     finals, hop = [], 0.0
     for k in range(n_sequences):
         commands = np.repeat(rng.uniform(-1, 1, (6, 2)), -(-steps // 6), axis=0)[:steps]
@@ -394,56 +398,59 @@ def _car_open_loop(env, seed: int, n_sequences: int = 16, seconds: float = 1.5):
         z0 = float(env.data.qpos[2])
         for a in commands:
             _, _, terminated, _, info = env.step(a)
-            hop = max(hop, abs(float(env.data.qpos[2]) - z0))
+            if free_joint:
+                hop = max(hop, abs(float(env.data.qpos[2]) - z0))
             if terminated:
                 break
         finals.append(None if terminated else info["state"][:2].copy())
-    return finals, hop
+    return finals, (hop if free_joint else None)
 
 
-@benchmark("car-physics-step", "what the car-vs-HalfCheetah target would cost: steps/s and fidelity "
-                               "at coarser physics steps")
+@benchmark("car-physics-step", "the v1 and v0 cars at other MuJoCo steps: steps/s and drift from the finest step")
 def _bench_car_physics_step(opts: Options) -> dict:
-    """The car env (unwrapped) at coarser MuJoCo steps, against HalfCheetah-v5 in the same run, with
-    how far its open-loop trajectories move from the default 2.5 ms step."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        cars = {ts: _car_with_physics_step(ts, tmp) for ts in CAR_PHYSICS_STEPS}
-    loops = [_env_loop(f"car@{ts:g}", env, opts.seed) for ts, env in cars.items()]
+    """Each car env (unwrapped) at several MuJoCo steps, with how far its open-loop trajectories move
+    from the finest step's; HalfCheetah-v5 in the same run as a reference number."""
+    cars = {(name, ts): _car_with_physics_step(name, ts) for name, steps in CAR_PHYSICS_STEPS.items() for ts in steps}
+    loops = [_env_loop(f"{name}@{ts:g}", env, opts.seed) for (name, ts), env in cars.items()]
     cheetah, cheetah_note = _make_half_cheetah()
     if cheetah is not None:
         loops.append(_env_loop("HalfCheetah-v5/gym.make", cheetah, opts.seed))
     rates = measure(loops, opts)
     cheetah_rate = rates["HalfCheetah-v5/gym.make"]["best"] if cheetah is not None else None
 
-    reference, _ = _car_open_loop(cars[CAR_PHYSICS_STEPS[0]], opts.seed)
+    from mbb_suite import task as task_lib
+
     result: dict[str, Any] = {"timing": rates, "half_cheetah_steps_per_s": cheetah_rate,
-                              "half_cheetah_note": cheetah_note, "steps": {}}
+                              "half_cheetah_note": cheetah_note, "tasks": {}}
     rows = []
-    for ts, env in cars.items():
-        finals, hop = _car_open_loop(env, opts.seed)
-        errors = [float(np.linalg.norm(f - r)) for f, r in zip(finals, reference) if f is not None and r is not None]
-        rate = rates[f"car@{ts:g}"]["best"]
-        r = {"physics_timestep": ts, "frame_skip": env._frame_skip, "steps_per_s": rate,
-             "over_half_cheetah": rate / cheetah_rate if cheetah_rate else None,
-             "mean_drift_m": float(np.mean(errors)), "max_drift_m": float(np.max(errors)),
-             "sequences": len(errors), "max_height_change_mm": 1e3 * hop}
-        result["steps"][f"{ts:g}"] = r
-        rows.append([f"{1e3 * ts:g}", str(r["frame_skip"]), _fmt_rate(rate),
-                     f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a",
-                     f"{r['mean_drift_m']:.3f}", f"{r['max_drift_m']:.3f}", str(len(errors)),
-                     f"{r['max_height_change_mm']:.1f}"])
+    for name, steps in CAR_PHYSICS_STEPS.items():
+        default = task_lib.load(name).physics_timestep
+        reference, _ = _car_open_loop(cars[(name, steps[0])], opts.seed)
+        result["tasks"][name] = {"default_physics_timestep": default, "steps": {}}
+        for ts in steps:
+            env = cars[(name, ts)]
+            finals, hop = _car_open_loop(env, opts.seed)
+            errors = [float(np.linalg.norm(f - r)) for f, r in zip(finals, reference) if f is not None and r is not None]
+            rate = rates[f"{name}@{ts:g}"]["best"]
+            r = {"physics_timestep": ts, "frame_skip": env._frame_skip, "steps_per_s": rate,
+                 "over_half_cheetah": rate / cheetah_rate if cheetah_rate else None,
+                 "mean_drift_m": float(np.mean(errors)), "max_drift_m": float(np.max(errors)),
+                 "sequences": len(errors), "max_height_change_mm": None if hop is None else 1e3 * hop}
+            result["tasks"][name]["steps"][f"{ts:g}"] = r
+            rows.append([name + (" (task)" if ts == default else ""), f"{1e3 * ts:g}", str(r["frame_skip"]),
+                         _fmt_rate(rate), f"{r['over_half_cheetah']:.2f}" if cheetah_rate else "n/a",
+                         f"{r['mean_drift_m']:.4f}", f"{r['max_drift_m']:.4f}", str(len(errors)),
+                         "-" if hop is None else f"{1e3 * hop:.1f}"])
     for env in cars.values():
         env.close()
     if cheetah is not None:
         cheetah.close()
-    print(f"car env (unwrapped) at coarser MuJoCo steps, best of {opts.repeats} x ~{opts.seconds:g} s; drift = "
-          f"|final (x, y) - the {1e3 * CAR_PHYSICS_STEPS[0]:g} ms run's| after 1.5 s of the same random "
-          f"piecewise-constant commands (over the n of 16 sequences that stay collision-free in both); height change "
-          f"= largest |chassis z - z at rest| (hopping, sinking into the floor)")
-    print(_table(["step_ms", "fskip", "steps/s", f"vs_cheetah(>={ENV_TARGET_CHEETAH_RATIO:g})", "mean_drift_m",
-                  "max_drift_m", "n", "height_mm"], rows))
+    print(f"car envs (unwrapped) at other MuJoCo steps, best of {opts.repeats} x ~{opts.seconds:g} s; drift = "
+          f"|final (x, y) - the finest step's| after 1.5 s of the same random piecewise-constant commands (over "
+          f"the n of 16 sequences that stay collision-free in both); height change = largest |chassis z - z at "
+          f"rest| (hopping, sinking into the floor; the velocity base has a fixed height)")
+    print(_table(["task", "step_ms", "fskip", "steps/s", "vs_cheetah", "mean_drift_m", "max_drift_m", "n",
+                  "height_mm"], rows))
     _report_notes(result, rates, cheetah_note)
     return result
 
