@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite import mpc, vi
-    from mbb_suite.experiments import curves, evaluate, paper, runner, sweep
+    from mbb_suite.experiments import curves, evaluate, paper, preflight, runner, sweep
     from mbb_suite.value import fit
     from mbb_suite.viz import rerun as viz
 
@@ -136,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_fit_parser(sub)
     runner.add_train_parser(sub)
     evaluate.add_eval_parser(sub)
+    preflight.add_preflight_parser(sub)
     sweep.add_sweep_parser(sub)
     curves.add_curves_parser(sub)
     paper.add_figure_parser(sub)
