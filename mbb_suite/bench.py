@@ -196,8 +196,7 @@ def _physics_loop(name: str, env, seed: int, reset_every: int = 100) -> Loop:
     qpos0, qvel0 = d.qpos.copy(), d.qvel.copy()
     fs = env._frame_skip
     n_rays = env._n_rays
-    vec = np.zeros(3 * n_rays)
-    env._ray_directions(env.get_state(), vec)       # the fan at the start pose
+    vec = env.ray_directions().ravel()                # the fan at the start pose
     origin = d.site_xpos[env._lidar_site]             # a view: follows the robot
     geom, dist = np.zeros(n_rays, dtype=np.int32), np.zeros(n_rays)
     cutoff = env.task.max_range

@@ -273,38 +273,33 @@ class MBBEnv(gym.Env):
     def ray_distances(self, state: np.ndarray | None = None) -> np.ndarray:
         """Noise-free ranges of the rays from the current pose (one ``mj_multiRay`` call);
         ``state`` may be passed when the caller has just read it."""
-        return self._cast_rays(self.get_state() if state is None else state).copy()
+        state = self.get_state() if state is None else state
+        return self._cast_rays(float(state[self._angle_index])).copy()
 
-    def _cast_rays(self, state: np.ndarray, angle: float | None = None) -> np.ndarray:
-        """Ranges into the env's own buffer (overwritten by the next cast; callers copy); ``angle`` is
-        ``state``'s angle when the caller has it as a float."""
-        self._ray_directions(state, self._ray_vec, angle)
+    def _cast_rays(self, angle: float) -> np.ndarray:
+        """Ranges at the state angle ``angle`` into the env's own buffer (overwritten by the next cast;
+        callers copy). Runs every step: one matrix-vector product for the fan, one ``mj_multiRay``."""
+        self._cos_sin[0], self._cos_sin[1] = math.cos(angle), math.sin(angle)
+        np.dot(self._ray_fan_matrix, self._cos_sin, out=self._ray_vec)
         mujoco.mj_multiRay(self.model, self.data, self._lidar_xpos, self._ray_vec, scene.RAY_GROUPS, 1, -1,
                            self._ray_geom, self._ray_dist, None, self._n_rays, self._max_range)
         if -1 in self._ray_geom.tolist():        # nothing within range (a list test: cheaper than numpy's)
             np.copyto(self._ray_dist, self._max_range, where=self._ray_geom < 0)
         return self._ray_dist
 
-    def _ray_directions(self, state: np.ndarray, out: np.ndarray, angle: float | None = None) -> None:
-        # One matrix-vector product into the buffer (this runs every step).
-        if angle is None:
-            angle = float(state[self._angle_index])
-        self._cos_sin[0], self._cos_sin[1] = math.cos(angle), math.sin(angle)
-        np.dot(self._ray_fan_matrix, self._cos_sin, out=out)
-
     def ray_directions(self, state: np.ndarray | None = None) -> np.ndarray:
         """Unit directions ``(n_rays, 3)`` of the rays at ``state`` (default: the current state)."""
-        out = np.zeros(3 * self._n_rays)
-        self._ray_directions(self.get_state() if state is None else np.asarray(state, dtype=float), out)
-        return out.reshape(self._n_rays, 3)
+        angle = float((self.get_state() if state is None else np.asarray(state, dtype=float))[self._angle_index])
+        return (self._ray_fan_matrix @ np.array([math.cos(angle), math.sin(angle)])).reshape(self._n_rays, 3)
 
     def ray_origin(self) -> np.ndarray:
         """World position ``(3,)`` the rays start from (the robot's ``lidar`` site)."""
         return self.data.site_xpos[self._lidar_site].copy()
 
     def _observation(self, state: np.ndarray, angle: float | None = None) -> np.ndarray:
-        """A fresh float32 array ``[state, rays]`` (never a view of internal buffers)."""
-        rays = self._cast_rays(state, angle)      # concatenate below copies it
+        """A fresh float32 array ``[state, rays]`` (never a view of internal buffers); ``angle`` is
+        ``state``'s angle when the caller has it as a float."""
+        rays = self._cast_rays(float(state[self._angle_index]) if angle is None else angle)   # copied below
         if self._noise_std > 0:
             # Noisy ranges stay physical: clipped to [0, max_range].
             rays = np.clip(rays + self.np_random.normal(0.0, self._noise_std, rays.shape), 0.0, self._max_range)
