@@ -11,6 +11,22 @@ A cell writes ``DIR/<task>/<algo>-<variant>-lam<lambda>/seed<k>/``:
 
 Killed mid-run, the same command resumes from ``checkpoint.zip`` (progress rows after it are dropped;
 the env restarts a fresh episode there, so a resumed run is not bit-identical to an uninterrupted one).
+
+Reliability:
+
+* every argument is checked when the :class:`RunConfig` is made (``--lam must be in [0, 1], got 1.5``),
+  so the command line, sweeps and the Python API refuse the same things (:class:`UserError`);
+* SIGINT/SIGTERM stop a cell cleanly: it saves a checkpoint at the last completed PPO iteration and
+  raises :class:`~mbb_suite._io.Interrupted`; a second signal stops at once;
+* a cell is locked while a process trains it (``lock``: pid and host of the holder); a second
+  process refuses, naming the holder; the lock of a dead process is taken over;
+* resuming refuses a changed task (``task_hash`` of ``config.json``) or V^M artifact (``vm.sha256``);
+* the previous checkpoint is kept as ``checkpoint.prev.zip`` until the new one is completely on disk;
+  an unreadable ``checkpoint.zip`` falls back to it (the run says which one it resumed from);
+* ``wall_time`` accumulates over resumes; SB3 writes no logger folder (``$TMPDIR/SB3-*``) and MuJoCo
+  no ``MUJOCO_LOG.TXT``;
+* progress: a live bar on a terminal, else one line per progress row (steps, steps/s, mean return,
+  success, ETA).
 """
 
 from __future__ import annotations
@@ -19,6 +35,8 @@ import csv
 import hashlib
 import json
 import math
+import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,13 +46,15 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 from tqdm import tqdm
 
 import mbb_suite
 from mbb_suite import envs, task as task_lib, value
-from mbb_suite._io import atomic_path, write_text
+from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, check_choice, check_int,
+                           check_number, quiet_mujoco_log, stop_on_signals, stop_reason, write_text)
 from mbb_suite.paths import data_dir
 from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures, initial_log_std
 
@@ -62,6 +82,30 @@ class RunConfig:
     gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
     ghost_critic: bool = True            # PPO MBB variants: also fit a ghost V^pi (replays, fig5/fig6)
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Refuse out-of-range settings up front (:class:`UserError` naming the ``mbb-suite train`` flag,
+        or the field where there is none)."""
+        from mbb_suite.rl.ppo import VARIANTS
+        from mbb_suite.rl.td3 import VARIANTS as TD3_VARIANTS
+
+        check_choice("--algo", self.algo, ("ppo", "td3"))
+        check_choice("--variant", self.variant, VARIANTS if self.algo == "ppo" else TD3_VARIANTS)
+        check_number("--lam", self.lam, 0.0, 1.0)
+        check_int("--seed", self.seed, 0, 2**32 - 1)
+        check_int("--timesteps", self.timesteps, 1, optional=True)
+        check_int("--eval-every", self.eval_every, 1)
+        check_int("--eval-episodes", self.eval_episodes, 1)
+        check_int("checkpoint_every", self.checkpoint_every, 1)
+        check_int("replay_every", self.replay_every, 0)
+        check_int("replay_episodes", self.replay_episodes, 1)
+        for k in self.snapshot_iterations:
+            check_int("snapshot_iterations", k, 0)
+        if not isinstance(self.overrides, dict):
+            raise UserError(f"overrides must be a dict of hyper-parameters, got {self.overrides!r}")
 
     @property
     def cell(self) -> str:
@@ -155,37 +199,68 @@ def evaluate(model, task: task_lib.Task, episodes: int, seed: int) -> tuple[floa
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+PROGRESS_MODES = ("bar", "lines", "none")
+
+
 class _Progress(BaseCallback):
-    """Writes progress rows, runs evaluations and checkpoints, drives the progress bar."""
+    """Writes progress rows, runs evaluations and checkpoints, reports progress and stops on :data:`STOP`.
+
+    ``mode``: ``bar`` (a live tqdm bar: steps, steps/s, ETA, mean return, success), ``lines`` (one
+    plain line per progress row, for logs) or ``none``."""
 
     def __init__(self, cfg: RunConfig, run_dir: Path, task: task_lib.Task, row_every: int, total: int,
-                 episodes: int = 0):
+                 episodes: int = 0, wall_time: float = 0.0, mode: str = "bar"):
         super().__init__()
         self.episodes = episodes
         self.cfg, self.dir, self.task, self.row_every, self.total = cfg, run_dir, task, row_every, total
         self.next_row = self.next_eval = self.next_ckpt = 0
-        self.bar = None
-        self.start = time.time()
+        self.mode, self.bar = mode, None
+        self.start = time.time() - wall_time   # wall_time accumulates over resumes
+        self.session_start, self.session_steps = time.time(), 0
+        self.stopped = False
+        self.in_rollout, self.rollout_start, self.last_checkpoint = False, 0, -1
+
+    @property
+    def name(self) -> str:
+        return f"{self.task.name} {self.cfg.cell} seed{self.cfg.seed}"
 
     def _on_training_start(self):
         t = self.model.num_timesteps
+        self.session_steps = t
+        self.last_checkpoint = max(self.last_checkpoint, t)
         self.next_row = (t // self.row_every + 1) * self.row_every
         self.next_eval = (t // self.cfg.eval_every + 1) * self.cfg.eval_every
         self.next_ckpt = (t // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
-        self.bar = tqdm(total=self.total, initial=t, desc=f"{self.task.name} {self.cfg.cell} seed{self.cfg.seed}",
-                        unit="step", leave=False, disable=None)
+        if self.mode == "bar":
+            self.bar = tqdm(total=self.total, initial=t, desc=self.name, unit="step", leave=False, dynamic_ncols=True)
 
     def _on_step(self) -> bool:
+        if STOP.is_set():
+            self.stopped = True
+            return False
         t = self.model.num_timesteps
         self.episodes += int(np.sum(self.locals["dones"]))
-        self.bar.update(t - self.bar.n)
+        if self.bar is not None:
+            self.bar.update(t - self.bar.n)
         if t >= self.next_row:
             self.next_row += self.row_every
             self._write_row(t)
-        if t >= self.next_ckpt:
-            self.next_ckpt += self.cfg.checkpoint_every
-            self.checkpoint()
+        if self.cfg.algo != "ppo" and t >= self.next_ckpt:   # PPO: after the update (_on_rollout_start)
+            self._periodic_checkpoint(t)
         return True
+
+    def _periodic_checkpoint(self, t: int) -> None:
+        while self.next_ckpt <= t:
+            self.next_ckpt += self.cfg.checkpoint_every
+        self.checkpoint()
 
     def _write_row(self, t: int) -> None:
         infos = list(self.model.ep_info_buffer)
@@ -210,10 +285,48 @@ class _Progress(BaseCallback):
             if new:
                 writer.writeheader()
             writer.writerow(row)
-        self.bar.set_postfix(ret=f"{row['mean_return']:.0f}", succ=f"{row['success_rate']:.2f}")
+        self._report(t, row)
+
+    def _report(self, t: int, row: dict) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix(ret=f"{row['mean_return']:.0f}", succ=f"{row['success_rate']:.2f}")
+        elif self.mode == "lines":
+            elapsed = time.time() - self.session_start
+            speed = (t - self.session_steps) / elapsed if elapsed > 0 else math.nan
+            eta = (self.total - t) / speed if speed > 0 else math.nan
+            evaluation = (f"  eval {float(row['eval_return']):+.1f} ({float(row['eval_success']):.2f})"
+                          if row["eval_return"] != "" else "")
+            print(f"{self.name}: {t}/{self.total} steps ({100 * t / self.total:.0f}%)  {speed:.0f} steps/s  "
+                  f"return {row['mean_return']:+.1f}  success {row['success_rate']:.2f}{evaluation}  "
+                  f"ETA {_duration(eta)}", flush=True)
 
     def checkpoint(self) -> None:
-        save_model(self.model, self.dir / "checkpoint.zip")
+        save_checkpoint(self.model, self.dir)
+        self.last_checkpoint = self.model.num_timesteps
+
+    def resume_point(self) -> int | None:
+        """Steps at which a stopped or interrupted run can be saved consistently, or None.
+
+        PPO: the start of the rollout being collected (the policy is still the one of that step; the
+        partial rollout is dropped); none while an update runs. TD3: the current step (its replay
+        buffer is never checkpointed)."""
+        if not self.in_rollout or self.model is None:
+            return None
+        return self.rollout_start if self.cfg.algo == "ppo" else self.model.num_timesteps
+
+    def save_resume_point(self) -> int | None:
+        """Checkpoint at :meth:`resume_point` if that is newer than the last checkpoint; returns the
+        steps of the newest checkpoint (None if there is none)."""
+        t = self.resume_point()
+        if t is not None and t > self.last_checkpoint:
+            now = self.model.num_timesteps
+            self.model.num_timesteps = t
+            try:
+                save_checkpoint(self.model, self.dir)
+            finally:
+                self.model.num_timesteps = now
+            self.last_checkpoint = t
+        return self.last_checkpoint if self.last_checkpoint > 0 else None
 
     def _record(self, iteration: int) -> None:
         from mbb_suite.viz.training import record_training_evaluation   # viz sits beside experiments
@@ -222,8 +335,11 @@ class _Progress(BaseCallback):
                                    seed=20_000 + self.cfg.seed * 100)
 
     def _on_rollout_start(self) -> None:
+        self.in_rollout, self.rollout_start = True, self.model.num_timesteps
         if self.cfg.algo != "ppo":
             return
+        if self.model.num_timesteps >= self.next_ckpt:   # the policy has been updated with every step so far
+            self._periodic_checkpoint(self.model.num_timesteps)
         iteration = self.model.num_timesteps // self.model.n_steps   # updates done so far
         if iteration in self.cfg.snapshot_iterations:
             path = self.dir / "snapshots" / f"iter{iteration:03d}.zip"
@@ -233,8 +349,14 @@ class _Progress(BaseCallback):
         if self.cfg.replay_every and iteration % self.cfg.replay_every == 0:
             self._record(iteration)
 
+    def _on_rollout_end(self) -> None:
+        self.in_rollout = False
+
     def _on_training_end(self):
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
+        if self.stopped:
+            return
         if self.cfg.algo == "ppo" and self.cfg.replay_every:   # the trained policy closes the recording
             iteration = self.model.num_timesteps // self.model.n_steps
             if not (self.dir / "replay" / f"iter{iteration:03d}.npz").exists():
@@ -246,17 +368,61 @@ def save_model(model, path: Path) -> None:
         model.save(fh)
 
 
-def _truncate_progress(path: Path, timesteps: int) -> int:
-    """Drop progress rows written after the checkpoint; returns the episode count at the checkpoint."""
+CHECKPOINT, PREVIOUS_CHECKPOINT = "checkpoint.zip", "checkpoint.prev.zip"
+
+
+def save_checkpoint(model, run_dir: Path) -> Path:
+    """Write ``checkpoint.zip`` completely (fsynced) before the previous one becomes
+    ``checkpoint.prev.zip``: some readable checkpoint exists at every moment."""
+    path, previous = run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT
+    with atomic_path(path, fsync=True) as tmp:
+        with tmp.open("wb") as fh:
+            model.save(fh)
+        if path.exists():
+            os.replace(path, previous)
+    return path
+
+
+def load_checkpoint(algo_cls, run_dir: Path, env):
+    """``(model, file name)`` of the newest readable checkpoint (``checkpoint.zip``, else
+    ``checkpoint.prev.zip``), ``(None, None)`` if the cell has none; an unreadable newest one is
+    reported and removed. Raises :class:`UserError` if none can be read."""
+    candidates = [run_dir / name for name in (CHECKPOINT, PREVIOUS_CHECKPOINT) if (run_dir / name).exists()]
+    errors = []
+    for path in candidates:
+        try:
+            model = algo_cls.load(path, env=env, device="cpu")
+        except Exception as exc:  # noqa: BLE001  (a truncated zip raises anything from AssertionError on)
+            errors.append(f"{path.name}: {type(exc).__name__}: {exc}")
+            print(f"{run_dir}: {path.name} is unreadable ({type(exc).__name__}: {exc})", flush=True)
+            continue
+        for broken in candidates[:candidates.index(path)]:
+            broken.unlink(missing_ok=True)
+        return model, path.name
+    if candidates:
+        raise UserError(f"{run_dir}: no readable checkpoint ({'; '.join(errors)}); delete {run_dir} to restart "
+                        f"this cell")
+    return None, None
+
+
+def _truncate_progress(path: Path, timesteps: int) -> tuple[int, float]:
+    """Drop progress rows written after the checkpoint; returns the episode count and the wall time
+    of the last kept row (0, 0.0 without one)."""
     if not path.exists():
-        return 0
+        return 0, 0.0
     with path.open() as fh:
         rows = [r for r in csv.DictReader(fh) if int(r["timesteps"]) <= timesteps]
     with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, PROGRESS_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
-    return int(rows[-1]["episodes"]) if rows else 0
+    if not rows:
+        return 0, 0.0
+    try:
+        wall = float(rows[-1].get("wall_time") or 0.0)
+    except ValueError:
+        wall = 0.0
+    return int(rows[-1]["episodes"]), wall if math.isfinite(wall) else 0.0
 
 
 def check_cell(cfg: RunConfig) -> None:
@@ -269,9 +435,30 @@ def check_cell(cfg: RunConfig) -> None:
     old = json.loads(path.read_text())
     if old.get("total_timesteps") != total or old.get("run", {}).get("overrides", {}) != json.loads(
             json.dumps(overrides, default=str)):
-        raise ValueError(f"{run_dir} holds a run with {old.get('total_timesteps')} steps and overrides "
-                         f"{old.get('run', {}).get('overrides')}, but {total} steps and {overrides} were asked for: "
-                         f"use another --out (or delete that folder)")
+        raise UserError(f"{run_dir} holds a run with {old.get('total_timesteps')} steps and overrides "
+                        f"{old.get('run', {}).get('overrides')}, but {total} steps and {overrides} were asked for: "
+                        f"use another --out (or delete that folder)")
+
+
+def check_resume(run_dir: Path, task: task_lib.Task, vm_path: "str | None") -> None:
+    """Resuming needs the task and V^M the cell started with: otherwise its progress.csv would mix
+    two reward definitions (or two baselines). Compares ``config.json``'s ``task_hash`` and
+    ``vm.sha256`` with the current ones."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+    if old.get("task_hash") and old["task_hash"] != task.hash:
+        raise UserError(f"{run_dir}: cannot resume, the task changed since this cell started: task_hash "
+                        f"{old['task_hash']} in config.json, {task.hash} now ({task.path}); restore the task, "
+                        f"use another --out, or delete {run_dir} to restart the cell")
+    old_vm = (old.get("vm") or {}).get("sha256")
+    if old_vm and vm_path:
+        new_vm = _sha256(Path(vm_path))
+        if new_vm != old_vm:
+            raise UserError(f"{run_dir}: cannot resume, the V^M artifact changed since this cell started: vm.sha256 "
+                            f"{old_vm} in config.json ({old['vm'].get('path')}), {new_vm} now ({vm_path}); restore "
+                            f"it, use another --out, or delete {run_dir} to restart the cell")
 
 
 def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
@@ -309,31 +496,70 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     raise ValueError(f"unknown algo {cfg.algo!r}, expected 'ppo' or 'td3'")
 
 
-def train(cfg: RunConfig) -> Path:
-    """Run (or resume, or skip if finished) one cell; returns its directory."""
+def _quiet_logger() -> Logger:
+    """An SB3 logger with no outputs: SB3's default one makes a ``$TMPDIR/SB3-<date>`` folder per run."""
+    return Logger(folder=None, output_formats=[])
+
+
+def _progress_mode(progress: "str | bool | None") -> str:
+    if progress is None:
+        return "bar" if sys.stdout.isatty() else "lines"
+    if progress is True:
+        return "bar"
+    if progress is False:
+        return "none"
+    return check_choice("progress", progress, PROGRESS_MODES)
+
+
+def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
+    """Run (or resume, or skip if finished) one cell; returns its directory.
+
+    ``progress``: ``"bar"``, ``"lines"`` (one line per progress row), ``"none"``; default: a bar when
+    stdout is a terminal, else lines. Raises :class:`UserError` for a cell it cannot run as asked
+    (budget, task or V^M changed, locked by another process, no readable checkpoint) and
+    :class:`Interrupted` when a signal stopped it (after saving a checkpoint)."""
+    cfg.validate()
+    if cfg.gradient_probe and (cfg.algo != "ppo" or cfg.variant == "baseline"):
+        raise UserError("gradient_probe needs a PPO MBB variant (it compares V^M and ghost V^pi advantages)")
+    mode = _progress_mode(progress)
     torch.set_num_threads(1)
+    quiet_mujoco_log()
     task = cfg.load_task()
     run_dir = cfg.run_dir()
     hyper = hyperparameters(cfg.algo, _env_id(task))
     total = int(cfg.timesteps or hyper["n_timesteps"])
     check_cell(cfg)
     if (run_dir / "DONE").exists():
-        print(f"{run_dir}: finished earlier, skipped")
+        print(f"{run_dir}: finished earlier, skipped", flush=True)
         return run_dir
+    if STOP.is_set():
+        raise Interrupted(f"{run_dir}: not started ({stop_reason()})")
     run_dir.mkdir(parents=True, exist_ok=True)
+    with FileLock(run_dir / "lock", what=str(run_dir)) as lock, stop_on_signals():
+        if lock.taken_over:
+            print(f"{run_dir}: took over the stale lock of {FileLock.describe(lock.taken_over)}", flush=True)
+        if (run_dir / "DONE").exists():   # finished by the process that held the lock before us
+            print(f"{run_dir}: finished earlier, skipped", flush=True)
+            return run_dir
+        return _train_locked(cfg, task, run_dir, hyper, total, mode)
+
+
+def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dict, total: int, mode: str) -> Path:
+    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant, hyper["gamma"])) if cfg.variant != "baseline"
+                         else None)
     env = _make_env(task, cfg.seed)
     algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
-    checkpoint = run_dir / "checkpoint.zip"
-    episodes = 0
-    if checkpoint.exists():
-        model = algo_cls.load(checkpoint, env=env, device="cpu")
-        episodes = _truncate_progress(run_dir / "progress.csv", model.num_timesteps)
-        print(f"{run_dir}: resuming at {model.num_timesteps} steps")
+    episodes, wall_time = 0, 0.0
+    if any((run_dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+        check_resume(run_dir, task, vm_path)
+    model, source = load_checkpoint(algo_cls, run_dir, env)
+    if model is not None:
+        episodes, wall_time = _truncate_progress(run_dir / "progress.csv", model.num_timesteps)
+        print(f"{run_dir}: resuming at {model.num_timesteps} steps from {source}", flush=True)
     else:
         (run_dir / "progress.csv").unlink(missing_ok=True)
         model = build_model(cfg, task, env)
-    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant, hyper["gamma"])) if cfg.variant != "baseline"
-                         else None)
+    model.set_logger(_quiet_logger())
     config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
               "task_overrides": list(task.overrides), "task_toml": task.source,
               "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
@@ -342,17 +568,26 @@ def train(cfg: RunConfig) -> Path:
                            "stable_baselines3": __import__("stable_baselines3").__version__}}
     write_text(run_dir / "config.json", json.dumps(config, indent=2, default=str))
     row_every = model.n_steps if cfg.algo == "ppo" else 1000
-    callback = _Progress(cfg, run_dir, task, row_every, total, episodes)
+    callback = _Progress(cfg, run_dir, task, row_every, total, episodes, wall_time, mode)
     if cfg.gradient_probe:
-        if cfg.algo != "ppo" or cfg.variant == "baseline":
-            raise ValueError("gradient_probe needs a PPO MBB variant (it compares V^M and ghost V^pi advantages)")
         from mbb_suite.rl.gradients import GradientProbe
 
         model.batch_hooks = [GradientProbe(run_dir / "probe")]
-    model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback, reset_num_timesteps=False)
+    try:
+        model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback,
+                    reset_num_timesteps=False)
+    except KeyboardInterrupt:   # Ctrl-C without our handlers, a second signal, a cancelled Ray task
+        callback.save_resume_point()
+        raise
+    if callback.stopped:
+        saved = callback.save_resume_point()
+        where = f"checkpoint at {saved} steps" if saved else "no checkpoint yet"
+        raise Interrupted(f"{run_dir}: stopped ({stop_reason() or 'on request'}), {where}; "
+                          f"rerun the same command to resume")
     save_model(model, run_dir / "model.zip")
     write_text(run_dir / "DONE", f"{model.num_timesteps}\n")
-    checkpoint.unlink(missing_ok=True)
+    for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
+        (run_dir / name).unlink(missing_ok=True)
     return run_dir
 
 

@@ -9,6 +9,14 @@ the others.
 Backends: ``local`` (default) a process pool over the cores, one torch thread per job; ``inline``
 the cells one after the other in this process; ``ray`` one
 Ray task per cell with one CPU each, on the cluster at ``--address`` or on a local Ray instance.
+
+Every field and every cell is checked when the file is read (a bad value raises ``TaskError`` naming
+the file and the field), so a sweep never starts half-valid. Stopping: SIGINT or SIGTERM (Ctrl-C)
+stops the sweep, its running cells save a checkpoint and stop, queued ones never start, and
+:func:`run_sweep` raises :class:`SweepInterrupted` (``mbb-suite sweep`` exits 130; the same command
+resumes). Local workers exit when the sweep process dies (even ``kill -9``), and a cell is locked
+while a process trains it, so two sweeps never train one cell at once (the second reports it failed,
+naming the holder).
 """
 
 from __future__ import annotations
@@ -16,15 +24,15 @@ from __future__ import annotations
 import math
 import os
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-from tqdm import tqdm
-
+from mbb_suite._io import (STOP, Interrupted, UserError, check_choice, check_int, exit_if_orphaned,
+                           init_worker_process, stop_on_signals, stop_reason)
 from mbb_suite.experiments.runner import RunConfig
-from mbb_suite.task import _Reader, read_toml
+from mbb_suite.task import TaskError, _Reader, read_toml
 
 
 @dataclass(frozen=True)
@@ -88,9 +96,18 @@ def load_sweep(path: "str | Path") -> Sweep:
     algos = strings("algos", {"ppo", "td3"})
     variants = strings("variants", set(VARIANTS))
     lams = tuple(float(v) for v in r.vector("lams", default=[1.0]))
+    if not lams:
+        raise r.error("lams", "expected a non-empty list of GAE lambdas")
+    bad = [v for v in lams if not 0.0 <= v <= 1.0]
+    if bad:
+        raise r.error("lams", f"every lambda must be in [0, 1], got {bad[0]:g}")
     seeds_raw = r._raw("seeds")
-    if not isinstance(seeds_raw, list) or not seeds_raw or not all(isinstance(s, int) for s in seeds_raw):
+    if not isinstance(seeds_raw, list) or not seeds_raw or not all(
+            isinstance(s, int) and not isinstance(s, bool) for s in seeds_raw):
         raise r.error("seeds", f"expected a non-empty list of integers, got {seeds_raw!r}")
+    bad = [s for s in seeds_raw if not 0 <= s < 2**32]
+    if bad:
+        raise r.error("seeds", f"every seed must be in [0, 2^32 - 1], got {bad[0]}")
     timesteps = r.integer("timesteps", None, positive=True) if "timesteps" in r.table else None
     out = r.string("out", "results")
     eval_every = r.integer("eval_every", 10240, positive=True)
@@ -111,11 +128,29 @@ def load_sweep(path: "str | Path") -> Sweep:
                                                   for k, v in overrides.items()):
         raise r.error("overrides", "expected tables [overrides.ppo] / [overrides.td3] of hyper-parameters")
     r.done()
-    return Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
-                 eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe)
+    sweep = Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
+                  eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe)
+    try:
+        sweep.cells()   # every cell's settings, checked by RunConfig
+    except UserError as exc:
+        raise TaskError(f"{path}: {exc}") from None
+    return sweep
 
 
-def _run_cell(cfg_fields: dict) -> dict:
+class SweepInterrupted(Interrupted):
+    """A signal stopped the sweep; ``results`` holds every cell's status (``interrupted``: it saved a
+    checkpoint and stopped; ``not started``; or what it finished with)."""
+
+    def __init__(self, message: str, results: list[dict]):
+        super().__init__(message)
+        self.results = results
+
+
+def _status(cfg_fields: dict, status: str, **extra) -> dict:
+    return {"cell": RunConfig(**cfg_fields).label, "status": status, **extra}
+
+
+def _run_cell(cfg_fields: dict, progress: str = "none") -> dict:
     """One cell in a worker: returns its status instead of raising, so one failure stops nothing."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -126,56 +161,133 @@ def _run_cell(cfg_fields: dict) -> dict:
     torch.set_num_threads(1)
     cfg = RunConfig(**cfg_fields)
     try:
+        if STOP.is_set():
+            return {"cell": cfg.label, "status": "not started"}
         finished = (cfg.run_dir() / "DONE").exists()
-        runner.train(cfg)   # checks the budget, skips a finished cell
+        runner.train(cfg, progress=progress)   # checks the budget, skips a finished cell
         return {"cell": cfg.label, "status": "skipped" if finished else "done"}
+    except KeyboardInterrupt as exc:   # Interrupted (a signal: checkpoint saved) or a cancelled Ray task
+        return {"cell": cfg.label, "status": "interrupted", "error": str(exc) or type(exc).__name__}
     except Exception as exc:  # noqa: BLE001  (reported, not raised)
         return {"cell": cfg.label, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc()}
+    finally:
+        exit_if_orphaned()   # the sweep process died: nobody waits for this result
+
+
+def _reporter(total: int, enabled: bool):
+    """Prints one line per finished cell (plain lines: workers print theirs too)."""
+    count = [0]
+
+    def report(result: dict) -> None:
+        count[0] += 1
+        if enabled:
+            error = f"  {result['error']}" if result["status"] == "failed" else ""
+            print(f"[{count[0]}/{total}] {result['status']:8s} {result['cell']}{error}", flush=True)
+
+    return report
+
+
+def _run_local(jobs: list[dict], workers: int, cell_progress: str, report) -> list[dict]:
+    """The cells on a spawn process pool, at most ``workers`` submitted at a time so that a stop leaves
+    the queued ones unstarted; workers die with this process (``init_worker_process``)."""
+    context = get_context("spawn")
+    stop_event = context.Event()
+    queue, running, results = list(jobs), {}, []
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
+                               initializer=init_worker_process, initargs=(os.getpid(), stop_event))
+    try:
+        while queue or running:
+            while queue and len(running) < workers and not STOP.is_set():
+                job = queue.pop(0)
+                running[pool.submit(_run_cell, job, cell_progress)] = job
+            if STOP.is_set():
+                stop_event.set()   # running cells checkpoint and stop
+            if not running:
+                break
+            done, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in done:
+                job = running.pop(future)
+                try:
+                    result = future.result()
+                except Exception as exc:  # noqa: BLE001  (a worker died: report the cell)
+                    result = _status(job, "failed", error=f"{type(exc).__name__}: {exc}")
+                results.append(result)
+                report(result)
+    except BaseException:   # a second signal: stop waiting (the workers stop on the event)
+        stop_event.set()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return results + [_status(job, "not started") for job in queue]
+
+
+def _run_ray(jobs: list[dict], workers: int, address: str | None, cell_progress: str, report) -> list[dict]:
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                 log_to_driver=False)
+    results = []
+    try:
+        remote = ray.remote(num_cpus=1)(_run_cell)
+        pending = {remote.remote(job, cell_progress): job for job in jobs}
+        cancelled = False
+        while pending:
+            if STOP.is_set() and not cancelled:   # queued tasks never start; running ones get KeyboardInterrupt
+                for ref in pending:
+                    ray.cancel(ref)
+                cancelled = True
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            for ref in ready:
+                job = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.TaskCancelledError:
+                    result = _status(job, "interrupted", error="cancelled by a stop")
+                except Exception as exc:  # noqa: BLE001  (a worker died: report the cell)
+                    result = _status(job, "failed", error=f"{type(exc).__name__}: {exc}")
+                results.append(result)
+                report(result)
+    finally:
+        if started:
+            ray.shutdown()
+    return results
 
 
 def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, address: str | None = None,
               out: str | None = None, progress: bool = True) -> list[dict]:
-    """Run every cell; returns one status dict per cell (``done``, ``skipped`` or ``failed`` + error)."""
+    """Run every cell; returns one status dict per cell (``done``, ``skipped`` or ``failed`` + error).
+
+    Every cell is checked before any starts (``UserError``). ``progress``: one line per finished cell
+    and the cells' own progress lines. SIGINT/SIGTERM stop the sweep: running cells save a checkpoint
+    and stop, queued ones never start, and :class:`SweepInterrupted` (with every status) is raised."""
+    check_choice("backend", backend, ("local", "inline", "ray"))
+    check_int("--workers", workers, 1, optional=True)
     jobs = [asdict(c) for c in sweep.cells(out)]
     workers = workers or os.cpu_count() or 1
-    bar = tqdm(total=len(jobs), desc=f"sweep {sweep.name} ({backend})", unit="cell", disable=not progress)
-    results = []
-    if backend == "inline":   # one cell after the other in this process (tests, debugging)
-        for job in jobs:
-            results.append(_run_cell(job))
-            bar.update()
-    elif backend == "local":
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-            for future in as_completed([pool.submit(_run_cell, job) for job in jobs]):
-                results.append(future.result())
-                bar.update()
-    elif backend == "ray":
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                     log_to_driver=False)
-        try:
-            remote = ray.remote(num_cpus=1)(_run_cell)
-            pending = {remote.remote(job): job for job in jobs}
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                job = pending.pop(ready[0])
-                try:
-                    results.append(ray.get(ready[0]))
-                except Exception as exc:  # noqa: BLE001  (a worker died: report the cell)
-                    results.append({"cell": RunConfig(**job).label, "status": "failed",
-                                    "error": f"{type(exc).__name__}: {exc}"})
-                bar.update()
-        finally:
-            if started:
-                ray.shutdown()
-    else:
-        raise ValueError(f"unknown backend {backend!r}, expected 'local', 'inline' or 'ray'")
-    bar.close()
-    return sorted(results, key=lambda r: r["cell"])
+    cell_progress = "lines" if progress else "none"
+    report = _reporter(len(jobs), progress)
+    results: list[dict] = []
+    with stop_on_signals():
+        if backend == "inline":   # one cell after the other in this process (tests, debugging)
+            for job in jobs:
+                result = _status(job, "not started") if STOP.is_set() else _run_cell(job, cell_progress)
+                results.append(result)
+                report(result)
+        elif backend == "local" and jobs:
+            results = _run_local(jobs, workers, cell_progress, report)
+        elif backend == "ray" and jobs:
+            results = _run_ray(jobs, workers, address, cell_progress, report)
+        stopped = stop_reason()
+    results = sorted(results, key=lambda r: r["cell"])
+    if stopped:
+        counts = {s: sum(r["status"] == s for r in results) for s in ("interrupted", "not started")}
+        raise SweepInterrupted(f"sweep {sweep.name} stopped ({stopped}): {counts['interrupted']} running cell(s) "
+                               f"saved a checkpoint and stopped, {counts['not started']} not started; rerun the "
+                               f"same command to resume", results)
+    return results
 
 
 def add_sweep_parser(subparsers) -> None:
@@ -188,10 +300,20 @@ def add_sweep_parser(subparsers) -> None:
     p.set_defaults(func=_run_sweep_cli)
 
 
-def _run_sweep_cli(args) -> int:
-    results = run_sweep(load_sweep(args.file), args.backend, args.workers, args.address, args.out)
+def _print_results(results: list[dict]) -> None:
     for r in results:
         print(f"{r['status']:8s} {r['cell']}" + (f"  {r['error']}" if r["status"] == "failed" else ""))
+
+
+def _run_sweep_cli(args) -> int:
+    check_int("--workers", args.workers, 1, optional=True)
+    sweep = load_sweep(args.file)
+    try:
+        results = run_sweep(sweep, args.backend, args.workers, args.address, args.out)
+    except SweepInterrupted as exc:
+        _print_results(exc.results)
+        raise
+    _print_results(results)
     failed = sum(r["status"] == "failed" for r in results)
     print(f"{len(results)} cells: {len(results) - failed} ok, {failed} failed")
     return 1 if failed else 0
