@@ -8,17 +8,39 @@ from pathlib import Path
 import numpy as np
 
 
+def read_progress(path: "str | Path") -> list[dict]:
+    """The rows of one ``progress.csv``; a file whose ``timesteps`` are not strictly increasing (two
+    processes trained the cell at once, or rows were pasted together) raises ``ValueError`` naming it."""
+    path = Path(path)
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    last = None
+    for k, row in enumerate(rows, start=2):   # line numbers of the file (line 1: the header)
+        try:
+            t = int(row["timesteps"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{path}: line {k}: no integer 'timesteps' ({row.get('timesteps')!r})") from None
+        if last is not None and t <= last:
+            raise ValueError(f"{path}: timesteps are not strictly increasing (line {k}: {t} after {last}); "
+                             f"was the cell trained by two processes at once? Delete its seed folder and rerun it")
+        last = t
+    return rows
+
+
 def load_cell(cell_dir: "str | Path", column: str = "mean_return") -> tuple[np.ndarray, np.ndarray, list[str]]:
     """``(timesteps, values (seeds x T), seed names)`` of one cell, truncated to the shortest seed.
 
-    Only finished seeds (``DONE``) and running ones with rows are read; empty cells raise ``ValueError``."""
+    Only finished seeds (``DONE``) and running ones with rows are read; empty cells, unknown columns
+    and progress files whose timesteps are not strictly increasing raise ``ValueError``."""
     runs = []
     for seed_dir in sorted(Path(cell_dir).glob("seed*")):
         path = seed_dir / "progress.csv"
         if not path.exists():
             continue
-        with path.open() as fh:
-            rows = [r for r in csv.DictReader(fh) if r[column] not in ("", "nan")]
+        rows = read_progress(path)
+        if rows and column not in rows[0]:
+            raise ValueError(f"{path}: no column {column!r} (have {', '.join(rows[0])})")
+        rows = [r for r in rows if r[column] not in ("", "nan")]
         if rows:
             runs.append((seed_dir.name, np.array([int(r["timesteps"]) for r in rows]),
                          np.array([float(r[column]) for r in rows])))
@@ -82,6 +104,8 @@ def _run_curves(args) -> int:
     cells = {}
     for spec in args.cells:
         label, _, folder = spec.rpartition("=")
+        if not Path(folder).is_dir():
+            raise FileNotFoundError(f"{folder}: no such cell folder (expected e.g. results/car/ppo-vi-fixed-lam1)")
         cells[label or Path(folder).name] = folder
     ylabel = {"mean_return": "average return (last 100 episodes)",
               "success_rate": "success rate (last 100 episodes)"}.get(args.column, args.column)
