@@ -9,13 +9,17 @@ import numpy as np
 from tqdm import tqdm
 
 from mbb_suite import envs
+from mbb_suite._io import check_int
 from mbb_suite.envs import EVENTS
 from mbb_suite.experiments.policies import make_policy
 
 
 def evaluate_policy(task, policy, episodes: int = 20, seed: int = 0, progress: bool = True) -> dict:
     """Episode ``k`` starts from ``reset(seed=seed + k)``. Returns ``episodes``, ``success_rate``,
-    ``mean_return``, ``events`` (count per event) and the per-episode ``returns``/``outcomes``."""
+    ``mean_return``, ``events`` (count per event) and the per-episode ``returns``/``outcomes``.
+    ``episodes`` must be >= 1 and ``seed`` >= 0 (``UserError`` otherwise)."""
+    check_int("--episodes", episodes, 1)
+    check_int("--seed", seed, 0, 2**32 - 1)
     env = envs.make(task)
     pol = make_policy(policy, env, seed)
     returns, outcomes = [], []
