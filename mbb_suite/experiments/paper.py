@@ -56,6 +56,12 @@ class Budget:
     seeds: int | None = None
     quick: bool = False
 
+    def __post_init__(self) -> None:
+        from mbb_suite._io import check_int
+
+        check_int("--timesteps", self.timesteps, 1, optional=True)
+        check_int("--seeds", self.seeds, 1, optional=True)
+
     @property
     def label(self) -> str:
         return self.label_for(None)
@@ -606,6 +612,9 @@ def add_figure_parser(subparsers) -> None:
 
 
 def _run_figure(args) -> int:
+    from mbb_suite._io import check_int
+
+    check_int("--workers", args.workers, 1, optional=True)
     budget = Budget(args.timesteps, args.seeds, args.quick)
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
