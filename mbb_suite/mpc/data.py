@@ -19,6 +19,9 @@ up front from ``seed``, so the dataset does not depend on the worker count or th
 Starts go in fixed chunks of ``chunk_size`` by index to a spawn process pool (one cached solver per
 worker); each finished chunk is written atomically to ``<out>.parts/`` and a rerun skips finished
 chunks (resume after a kill). The final ``.npz`` is assembled atomically, then the parts are removed.
+SIGINT/SIGTERM stop the run cleanly: no new chunk starts, running ones stop at their next start,
+finished chunks are kept and :class:`~mbb_suite._io.Interrupted` is raised (``mbb-suite mpc`` exits
+130; the same command resumes). Workers exit when the parent process dies (even ``kill -9``).
 
 Dataset (``.npz``, read by :func:`mbb_suite.value.fit.mpc_dataset`), per start (``N = n``):
 ``starts (N, n_s)``, ``states (N, H+1, n_s)``, ``actions (N, H, 2)`` (physical units),
@@ -51,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import atomic_path
+from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, init_worker_process,
+                           stop_on_signals, stop_reason)
 from mbb_suite.mpc.config import MPCConfig
 from mbb_suite.mpc.solver import MPCResult, MPCSolver, box_distance, obstacle_boxes
 
@@ -188,7 +192,11 @@ def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: flo
 _WORKER: dict = {}
 
 
-def _init_worker(task_source: str, task_hash: str) -> None:
+def _init_worker(task_source: str, task_hash: str, parent_pid: int | None = None, stop_event=None) -> None:
+    """Load the task in this process; in a pool worker (``parent_pid``) also stop on the parent's
+    ``stop_event`` or a signal and die with the parent (:func:`mbb_suite._io.init_worker_process`)."""
+    if parent_pid is not None:
+        init_worker_process(parent_pid, stop_event)
     import mbb_suite  # noqa: F401  (MUJOCO_GL, env registration)
 
     task = task_lib.load(task_source)      # the resolved task (extends and overrides applied)
@@ -205,7 +213,11 @@ def _solve_chunk(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
 
     task = _WORKER["task"]
     solver = get_solver(task)
-    results = [solver.solve(s0) for s0 in starts]
+    results = []
+    for s0 in starts:
+        if STOP.is_set():   # a signal or the parent's stop: this chunk is dropped, a rerun redoes it
+            raise Interrupted(f"chunk of starts {int(index[0])}..{int(index[-1])} stopped ({stop_reason()})")
+        results.append(solver.solve(s0))
     rows_traj, rows_step, rows_label, rows_state, events, lengths = [], [], [], [], [], []
     for i, r in zip(index, results):
         labels, ev = label_trajectory(task, r.states, gamma)
@@ -287,6 +299,44 @@ def _parts_dir(out: Path) -> Path:
     return out.with_name(out.name + ".parts")
 
 
+def _run_pool(task, chunks, starts, gamma, pending, workers, write_part, bar) -> None:
+    """The pending chunks on a spawn pool whose workers stop on a signal or on this process's stop
+    (a shared event) and die with it; a stop cancels the queued chunks and keeps the finished ones."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    context = multiprocessing.get_context("spawn")
+    stop_event = context.Event()
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=context,
+                                   initializer=_init_worker,
+                                   initargs=(task.source, task.hash, os.getpid(), stop_event))
+        try:
+            futures = {pool.submit(_solve_chunk, chunks[k], starts[chunks[k]], gamma): k for k in pending}
+            waiting = set(futures)
+            while waiting:
+                if STOP.is_set() and not stop_event.is_set():
+                    stop_event.set()
+                    for fut in waiting:
+                        fut.cancel()
+                done, waiting = wait(waiting, timeout=0.5, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    if fut.cancelled():
+                        continue
+                    error = fut.exception()
+                    if isinstance(error, Interrupted) and STOP.is_set():
+                        continue
+                    if error is not None:
+                        raise error
+                    k = futures[fut]
+                    write_part(k, fut.result())
+                    bar.update(len(chunks[k]))
+        except BaseException:
+            stop_event.set()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
+
 def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = None, *, seed: int = 0,
              starts: np.ndarray | None = None, gamma: float = 0.998, workers: int | None = None,
              chunk_size: int = 10, feasible_only: bool = True, region: str = "free", progress: bool = True,
@@ -302,6 +352,8 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
     task = task_lib.load(task)
     out = Path(out)
     t0 = time.perf_counter()
+    check_int("workers", workers, 1, optional=True)
+    check_number("gamma", gamma, 0.0, 1.0, low_open=True)
     if starts is None:
         if n is None or n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
@@ -357,30 +409,27 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
 
     bar = tqdm(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", disable=not progress, smoothing=0.1)
     try:
-        if workers == 1 or len(pending) <= 1:
-            _init_worker(task.source, task.hash)
-            for k in pending:
-                write_part(k, _solve_chunk(chunks[k], starts[chunks[k]], gamma))
-                bar.update(len(chunks[k]))
-        else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            with _single_threaded_children():
-                pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)),
-                                           mp_context=multiprocessing.get_context("spawn"),
-                                           initializer=_init_worker, initargs=(task.source, task.hash))
-                try:
-                    futures = {pool.submit(_solve_chunk, chunks[k], starts[chunks[k]], gamma): k for k in pending}
-                    for fut in as_completed(futures):
-                        k = futures[fut]
-                        write_part(k, fut.result())
-                        bar.update(len(chunks[k]))
-                except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
-                pool.shutdown(wait=True)
+        with stop_on_signals():
+            if workers == 1 or len(pending) <= 1:
+                _init_worker(task.source, task.hash)
+                for k in pending:
+                    if STOP.is_set():
+                        break
+                    try:
+                        arrays = _solve_chunk(chunks[k], starts[chunks[k]], gamma)
+                    except Interrupted:
+                        break
+                    write_part(k, arrays)
+                    bar.update(len(chunks[k]))
+            else:
+                _run_pool(task, chunks, starts, gamma, pending, workers, write_part, bar)
+            stopped = stop_reason()
     finally:
         bar.close()
+    if stopped:
+        have = sum(p.is_file() for p in part_path)
+        raise Interrupted(f"mpc {task.name}: stopped ({stopped}) with {have} of {len(chunks)} chunks done in {parts}; "
+                          f"rerun the same command to resume")
     if any(not p.is_file() for p in part_path):
         return None
 
@@ -460,9 +509,12 @@ def add_mpc_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_mpc(args) -> int:
+    check_int("--n", args.n, 1)
+    check_int("--seed", args.seed, 0, 2**32 - 1)
+    check_int("--workers", getattr(args, "workers", None), 1, optional=True)
+    check_int("--chunk-size", getattr(args, "chunk_size", 10), 1)
+    check_number("--gamma", getattr(args, "gamma", 0.998), 0.0, 1.0, low_open=True)
     task = task_lib.load(args.task)
-    if args.n < 1:
-        raise SystemExit(f"--n must be >= 1, got {args.n}")
     out = args.out
     if out is None:
         from mbb_suite.paths import data_dir
