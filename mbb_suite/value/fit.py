@@ -87,6 +87,12 @@ def add_fit_parser(subparsers) -> None:
 
 
 def _run_fit(args) -> int:
+    from mbb_suite._io import check_int, check_number
+
+    check_int("--n", args.n, 2)   # one sample at least is held out
+    check_int("--epochs", args.epochs, 1)
+    check_number("--gamma", args.gamma, 0.0, 1.0, low_open=True)
+    check_int("--seed", args.seed, 0, 2**32 - 1)
     import torch
 
     torch.set_num_threads(1)   # a 64-64 MLP gains nothing from threads; two oversubscribe 2 cores
