@@ -1,10 +1,35 @@
-"""The ``mbb-suite`` command line: ``mbb-suite <command> --help`` for each command."""
+"""The ``mbb-suite`` command line: ``mbb-suite <command> --help`` for each command.
+
+Errors. A *user error* prints one line ``error: <message>`` to stderr and exits 2: a bad argument
+(:class:`mbb_suite._io.UserError`, e.g. ``--lam must be in [0, 1], got 1.5``), a bad task or sweep
+file (:class:`mbb_suite.task.TaskError`), an artifact that does not match the task or is missing
+(the loaders' ``ValueError`` / ``FileNotFoundError``). These are exactly the exception types
+:data:`USER_ERRORS` (``ValueError`` covers ``UserError`` and ``TaskError``); anything else is a bug
+and shows its traceback. ``mbb-suite --debug <command> ...`` shows the traceback of user errors too.
+A signal (Ctrl-C, SIGTERM) stops the long commands (train, sweep, mpc, figure, demo) after they
+saved their work: ``interrupted: <what was kept>``, exit 130; the same command resumes.
+
+Start-up. Building the parser imports no heavy library (torch, stable-baselines3, CasADi, Rerun,
+matplotlib, numba): a command's module is imported only when that command runs or shows its help.
+
+Footprint. Nothing is written outside the chosen output folders: MuJoCo's ``MUJOCO_LOG.TXT`` is
+turned off (its warnings still reach the console), training gives SB3 a logger without a folder
+(no ``$TMPDIR/SB3-*``), and writing ``.rrd`` recordings touches no Rerun config; the Rerun *viewer*
+(``rerun FILE``, started by you) keeps its analytics settings in ``~/.config/rerun/analytics.json``:
+``rerun analytics disable`` opts out.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
+import traceback
 from pathlib import Path
+
+from mbb_suite._io import check_int, check_number, quiet_mujoco_log
+
+USER_ERRORS = (ValueError, FileNotFoundError)   # UserError and TaskError are ValueErrors
 
 
 def _save_png(path: Path, frame) -> None:
@@ -40,7 +65,12 @@ def _cmd_tasks(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    state = [float(v) for v in args.state.split(",")] if args.state else None
+    check_int("--width", args.width, 1, 8192)
+    check_int("--height", args.height, 1, 8192)
+    try:
+        state = [float(v) for v in args.state.split(",")] if args.state else None
+    except ValueError:
+        raise ValueError(f"--state must be comma-separated numbers, got {args.state!r}") from None
     out = render_task(args.task, Path(args.out), state, args.width, args.height)
     print(f"wrote {out}")
     return 0
@@ -62,6 +92,9 @@ def _cmd_demo(args) -> int:
     """The main job at a small budget: PPO baseline vs VI-fixed on the car, trained side by side, with
     their learning curve, Rerun recordings of training and of the trained MBB policy, a picture of
     every task and an episode of the greedy policy on the shipped VI solution."""
+    check_int("--timesteps", args.timesteps, 1)
+    check_number("--lam", args.lam, 0.0, 1.0)
+    check_int("--seed", args.seed, 0, 2**32 - 1)
     from mbb_suite.experiments import curves
     from mbb_suite.experiments.sweep import Sweep, run_sweep
     from mbb_suite.viz import rerun as viz
@@ -97,8 +130,53 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mbb-suite", description=__doc__)
+# Commands whose modules import heavy libraries: name -> (module, parser function, help). The module
+# is imported only for the command being run (tests/test_cli.py checks the help against the modules).
+LAZY_COMMANDS = {
+    "vi": ("mbb_suite.vi", "add_vi_parser", "solve the grid value iteration V^M of a task's reduced model"),
+    "mpc": ("mbb_suite.mpc.data", "add_mpc_parser",
+            "MPC value dataset: solve problem (15) from sampled free starts, label the states with their "
+            "discounted return, render the rays, save an .npz (resumable)"),
+    "fit": ("mbb_suite.value.fit", "add_fit_parser", "train the MLP V^M on VI samples or a labelled MPC dataset"),
+    "train": ("mbb_suite.experiments.runner", "add_train_parser",
+              "train PPO/TD3 with or without V^M (one resumable cell)"),
+    "eval": ("mbb_suite.experiments.evaluate", "add_eval_parser",
+             "evaluate a policy (random, vi-greedy, mpc or a model.zip)"),
+    "sweep": ("mbb_suite.experiments.sweep", "add_sweep_parser",
+              "run a sweep file (tasks x algos x variants x lambdas x seeds)"),
+    "curves": ("mbb_suite.experiments.curves", "add_curves_parser",
+               "plot learning curves (mean +- std over seeds) of result cells"),
+    "figure": ("mbb_suite.experiments.paper", "add_figure_parser",
+               "reproduce a figure/table of the paper (runs its sweep, then plots)"),
+    "replay": ("mbb_suite.viz.rerun", "add_replay_parser", "record episodes of a task into a Rerun .rrd file"),
+}
+
+
+def _add_lazy(sub, names, load) -> None:
+    """The real parsers of the commands in ``load`` (None: all), placeholders for the others."""
+    for name in names:
+        module, function, help_text = LAZY_COMMANDS[name]
+        if load is None or name in load:
+            getattr(importlib.import_module(module), function)(sub)
+        else:
+            p = sub.add_parser(name, help=help_text, add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+            p.set_defaults(func=None, placeholder=True)
+
+
+def _requested_command(argv: list[str]) -> str | None:
+    """The command named on the command line (the first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.ArgumentParser:
+    """The ``mbb-suite`` parser. ``load``: the commands of :data:`LAZY_COMMANDS` to build for real
+    (their modules are imported); None builds every command."""
+    parser = argparse.ArgumentParser(prog="mbb-suite", description=__doc__.split("\n\n")[0],
+                                     epilog="errors: a bad argument, task file or artifact prints one line "
+                                            "'error: ...' and exits 2 (--debug: the traceback); a signal stops "
+                                            "long commands after saving their work (exit 130)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of errors")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("tasks", help="list the shipped tasks")
@@ -126,21 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="task of the training comparison (trap_goal shows VI-fixed learning faster in ~1 min)")
     p.set_defaults(func=_cmd_demo)
 
-    from mbb_suite import mpc, vi
-    from mbb_suite.experiments import curves, evaluate, paper, preflight, runner, sweep
-    from mbb_suite.value import fit
-    from mbb_suite.viz import rerun as viz
+    from mbb_suite.experiments import preflight   # light: numpy only
 
-    vi.add_vi_parser(sub)
-    mpc.add_mpc_parser(sub)
-    fit.add_fit_parser(sub)
-    runner.add_train_parser(sub)
-    evaluate.add_eval_parser(sub)
+    _add_lazy(sub, ("vi", "mpc", "fit", "train", "eval"), load)
     preflight.add_preflight_parser(sub)
-    sweep.add_sweep_parser(sub)
-    curves.add_curves_parser(sub)
-    paper.add_figure_parser(sub)
-    viz.add_replay_parser(sub)
+    _add_lazy(sub, ("sweep", "curves", "figure", "replay"), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too
         dests = {action.dest for action in command._actions}
         if "task" in dests and "set" not in dests and name != "demo":
@@ -150,15 +218,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     import mbb_suite  # noqa: F401  (sets MUJOCO_GL, registers the envs)
 
-    args = build_parser().parse_args(argv)
-    if getattr(args, "set", None) and args.command not in ("train", "demo"):
-        from mbb_suite import task as task_lib
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = _requested_command(argv)
+    args = build_parser(load={command} & set(LAZY_COMMANDS)).parse_args(argv)
+    quiet_mujoco_log()
+    try:
+        if getattr(args, "set", None) and args.command not in ("train", "demo"):
+            from mbb_suite import task as task_lib
 
-        args.task = task_lib.load(args.task, args.set)   # commands take a name, a path or a loaded Task
-    return int(args.func(args) or 0)
+            args.task = task_lib.load(args.task, args.set)   # commands take a name, a path or a loaded Task
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt as exc:   # Interrupted: a signal stopped a long command after it saved its work
+        if args.debug:
+            traceback.print_exc()
+        print(f"interrupted: {_one_line(exc)}" if str(exc) else "interrupted", file=sys.stderr)
+        return 130
+    except USER_ERRORS as exc:
+        if args.debug:
+            raise
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -43,6 +43,12 @@ method has it called before every episode. ``mbb_suite.experiments.policies.make
 to factories ``(env, seed) -> policy``; later stages add theirs there.
 
 Seeding: episode ``k`` is ``env.reset(seed=seed + k)``; the policy factory gets ``seed`` once.
+
+Footprint: recording writes only ``out`` (and its temporary file beside it); the SDK reads or writes no
+Rerun config (checked by tests/test_reliability.py with ``HOME`` and the XDG folders redirected). The
+Rerun *viewer* (``rerun FILE``) is another program: on its first start it writes its analytics
+settings to ``~/.config/rerun/analytics.json`` (and pending events under ``~/.local/share/rerun``);
+``rerun analytics disable`` opts out, there is no environment variable for it.
 """
 
 from __future__ import annotations
