@@ -77,12 +77,16 @@ class UserError(ValueError):
     and exits 2. A ``ValueError``, so callers that catch those keep working."""
 
 
+def _number(v) -> str:
+    return str(v) if isinstance(v, numbers.Integral) else f"{v:g}"
+
+
 def _interval(low, high, low_open: bool, high_open: bool) -> str:
     if low is not None and high is not None:
-        return f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        return f"in {'(' if low_open else '['}{_number(low)}, {_number(high)}{')' if high_open else ']'}"
     if low is not None:
-        return f"{'>' if low_open else '>='} {low:g}"
-    return f"{'<' if high_open else '<='} {high:g}"
+        return f"{'>' if low_open else '>='} {_number(low)}"
+    return f"{'<' if high_open else '<='} {_number(high)}"
 
 
 def check_int(name: str, value, low: int | None = None, high: int | None = None, *, optional: bool = False):

@@ -47,3 +47,40 @@ def test_tasks_lists_every_env(capsys):
     assert cli.main(["tasks"]) == 0
     out = capsys.readouterr().out
     assert "MBB/Car-v0" in out and "MBB/Quadrotor-v0" in out and "MBB/TrapGoal-v0" in out
+
+
+def test_help_lists_every_command_and_exits_0(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    for name in ("tasks", "vi", "mpc", "fit", "train", "eval", "preflight", "sweep", "curves", "figure", "replay"):
+        assert name in out
+    assert "--debug" in out
+
+
+def test_a_command_stopped_by_a_signal_exits_130(monkeypatch, capsys):
+    from mbb_suite._io import Interrupted
+
+    def stopped(args):
+        raise Interrupted("results/car/ppo-baseline-lam1/seed0: stopped (SIGTERM), checkpoint at 512 steps")
+
+    monkeypatch.setattr(cli, "_cmd_tasks", stopped)
+    assert cli.main(["tasks"]) == 130
+    assert capsys.readouterr().err == ("interrupted: results/car/ppo-baseline-lam1/seed0: stopped (SIGTERM), "
+                                       "checkpoint at 512 steps\n")
+
+
+def test_a_bug_is_not_a_user_error(monkeypatch):
+    def bug(args):
+        raise KeyError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_tasks", bug)
+    with pytest.raises(KeyError):
+        cli.main(["tasks"])
+
+
+def test_a_missing_artifact_is_a_user_error(tmp_path, capsys):
+    assert cli.main(["eval", "--task", "car", "--policy", str(tmp_path / "nope.zip"), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "nope.zip" in err and err.count("\n") == 1

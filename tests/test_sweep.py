@@ -60,6 +60,15 @@ def test_sweep_cells_cover_the_product(tmp_path):
     ('algos = ["ppo"]', 'algos = ["a2c"]', "algos"),
     ("seeds = [0]", 'seeds = ["zero"]', "seeds"),
     ('name = "tiny"', 'name = "tiny"\nbudget = 3', "budget"),
+    ("lams = [1.0]", "lams = [1.5]", "lams"),
+    ("lams = [1.0]", "lams = [-1.0]", "lams"),
+    ("lams = [1.0]", "lams = []", "lams"),
+    ("seeds = [0]", "seeds = [-1]", "seeds"),
+    ("seeds = [0]", "seeds = [true]", "seeds"),
+    ("timesteps = 256", "timesteps = 0", "timesteps"),
+    ("timesteps = 256", "timesteps = -5", "timesteps"),
+    ("eval_every = 256", "eval_every = 0", "eval_every"),
+    ("eval_episodes = 1", "eval_episodes = 0", "eval_episodes"),
 ])
 def test_bad_sweep_file_names_the_field(tmp_path, old, new, field):
     with pytest.raises(TaskError, match=f"'{field}'"):
@@ -82,3 +91,22 @@ def test_sweep_passes_snapshots_replays_and_probe_to_its_cells(tmp_path):
 def test_bad_sweep_extras_name_the_field(tmp_path, line, field):
     with pytest.raises(TaskError, match=f"'{field}'"):
         load_sweep(_write(tmp_path, SWEEP.replace("eval_episodes = 1", f"eval_episodes = 1\n{line}")))
+
+
+def test_a_sweep_built_in_python_refuses_a_bad_cell_before_running_any(tmp_path):
+    from dataclasses import replace
+
+    from mbb_suite._io import UserError
+
+    sweep = replace(load_sweep(_write(tmp_path)), lams=(1.5,))
+    with pytest.raises(UserError, match=r"--lam must be in \[0, 1\], got 1.5"):
+        run_sweep(sweep, backend="inline", out=str(tmp_path / "results"), progress=False)
+    assert not (tmp_path / "results").exists()
+
+
+def test_sweep_progress_is_one_line_per_cell(tmp_path, capsys):
+    text = SWEEP.replace('variants = ["baseline", "vi-fixed"]', 'variants = ["baseline"]')
+    results = run_sweep(load_sweep(_write(tmp_path, text)), backend="inline", out=str(tmp_path / "r"))
+    out = capsys.readouterr().out
+    assert [r["status"] for r in results] == ["done"]
+    assert "[1/1] done" in out and "car ppo-baseline-lam1 seed0: 256/256 steps (100%)" in out
