@@ -111,3 +111,41 @@ def test_a_results_folder_holds_one_budget(tmp_path):
         runner.train(_cfg(tmp_path, timesteps=1024))
     with pytest.raises(ValueError, match="overrides"):
         runner.train(_cfg(tmp_path, timesteps=512, overrides={**QUICK, "n_epochs": 2}))
+
+
+def test_td3_cell_stopped_by_a_signal_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+
+    from mbb_suite._io import Interrupted
+
+    cfg = _cfg(tmp_path, algo="td3", timesteps=2000, eval_every=10**6, checkpoint_every=500,
+               overrides={"learning_starts": 1500, "batch_size": 64, "buffer_size": 5000})
+    original = runner._Progress._write_row
+
+    def signal_at_1000(self, t):
+        original(self, t)
+        if t == 1000:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(runner._Progress, "_write_row", signal_at_1000)
+    with pytest.raises(Interrupted, match="checkpoint at 1001 steps"):   # TD3 saves the step it stopped at
+        runner.train(cfg)
+    monkeypatch.setattr(runner._Progress, "_write_row", original)
+    run_dir = runner.train(cfg)
+    assert "resuming at 1001 steps from checkpoint.zip" in capsys.readouterr().out
+    assert [int(r["timesteps"]) for r in _rows(run_dir)] == [1000, 2000]
+
+
+def test_a_finished_cell_whose_task_changed_is_kept_with_a_note(tmp_path, capsys):
+    from pathlib import Path
+
+    task = tmp_path / "car.toml"
+    task.write_text((Path(__file__).resolve().parents[1] / "tasks" / "car.toml").read_text())
+    cfg = _cfg(tmp_path, task=str(task), timesteps=256, out=str(tmp_path / "results"))
+    run_dir = runner.train(cfg)
+    task.write_text(task.read_text().replace("max_steps = 300", "max_steps = 299"))
+    runner.train(cfg)
+    out = capsys.readouterr().out
+    assert "finished earlier, skipped (note: trained with task_hash" in out and "delete" in out
+    assert (run_dir / "DONE").exists()

@@ -440,6 +440,17 @@ def check_cell(cfg: RunConfig) -> None:
                         f"use another --out (or delete that folder)")
 
 
+def _changed_since(run_dir: Path, task: task_lib.Task) -> str:
+    """A note for a finished cell whose task has changed since (it is kept, not retrained)."""
+    try:
+        old = json.loads((run_dir / "config.json").read_text()).get("task_hash")
+    except (OSError, ValueError):
+        return ""
+    if old and old != task.hash:
+        return f" (note: trained with task_hash {old}, the task is now {task.hash}; delete {run_dir} to retrain it)"
+    return ""
+
+
 def check_resume(run_dir: Path, task: task_lib.Task, vm_path: "str | None") -> None:
     """Resuming needs the task and V^M the cell started with: otherwise its progress.csv would mix
     two reward definitions (or two baselines). Compares ``config.json``'s ``task_hash`` and
@@ -530,7 +541,7 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
     total = int(cfg.timesteps or hyper["n_timesteps"])
     check_cell(cfg)
     if (run_dir / "DONE").exists():
-        print(f"{run_dir}: finished earlier, skipped", flush=True)
+        print(f"{run_dir}: finished earlier, skipped{_changed_since(run_dir, task)}", flush=True)
         return run_dir
     if STOP.is_set():
         raise Interrupted(f"{run_dir}: not started ({stop_reason()})")
