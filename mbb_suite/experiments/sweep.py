@@ -21,10 +21,9 @@ naming the holder).
 
 from __future__ import annotations
 
-import math
 import os
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -200,7 +199,12 @@ def _run_local(jobs: list[dict], workers: int, cell_progress: str, report) -> li
         while queue or running:
             while queue and len(running) < workers and not STOP.is_set():
                 job = queue.pop(0)
-                running[pool.submit(_run_cell, job, cell_progress)] = job
+                try:
+                    running[pool.submit(_run_cell, job, cell_progress)] = job
+                except BrokenExecutor as exc:   # a worker died earlier: the pool takes no more jobs
+                    result = _status(job, "failed", error=f"{type(exc).__name__}: {exc}")
+                    results.append(result)
+                    report(result)
             if STOP.is_set():
                 stop_event.set()   # running cells checkpoint and stop
             if not running:

@@ -54,8 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, init_worker_process,
-                           stop_on_signals, stop_reason)
+from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, exit_if_orphaned,
+                           init_worker_process, stop_on_signals, stop_reason)
 from mbb_suite.mpc.config import MPCConfig
 from mbb_suite.mpc.solver import MPCResult, MPCSolver, box_distance, obstacle_boxes
 
@@ -216,6 +216,7 @@ def _solve_chunk(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
     results = []
     for s0 in starts:
         if STOP.is_set():   # a signal or the parent's stop: this chunk is dropped, a rerun redoes it
+            exit_if_orphaned()
             raise Interrupted(f"chunk of starts {int(index[0])}..{int(index[-1])} stopped ({stop_reason()})")
         results.append(solver.solve(s0))
     rows_traj, rows_step, rows_label, rows_state, events, lengths = [], [], [], [], [], []
