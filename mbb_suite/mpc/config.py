@@ -28,6 +28,7 @@ reads and checks them. Layout::
     max_failures = 3              # failed warm steps in a row (plan replayed) before a cold full-H solve
     free_steps = 2                # no S~ / obstacle constraints on the steps s_0 fixes (see MPCPolicy)
     horizon = 140                 # H of the policy's solves (default: mpc.horizon)
+    d_min = 0.3                   # safety distance of the policy's solves (default: mpc.d_min)
     model = "appendix"            # plan with the reduced model ([model]) or "matched": the full system's
                                   # parameters, action range, goal and obstacles ([robot], [action], ...)
     [mpc.policy.state_bounds]     # optional: S~ of the policy's solves (e.g. the full system's collision margins)
@@ -60,6 +61,7 @@ class PolicyConfig:
     max_failures: int = 3
     model: str = "appendix"                  # "appendix" (the reduced model) or "matched" (the full system's)
     horizon: int | None = None               # H of the policy's first solve (None: mpc.horizon)
+    d_min: float | None = None               # safety distance of the policy's solves (None: mpc.d_min)
     state_low: np.ndarray | None = None      # S~ of the policy's solves (None: the problem's)
     state_high: np.ndarray | None = None
 
@@ -128,10 +130,11 @@ class MPCConfig:
             if "state_bounds" in pol.table:
                 p_low, p_high = _state_bounds(pol, task)
             p_horizon = pol.integer("horizon", horizon, positive=True)
+            p_dmin = pol.number("d_min", d_min, nonnegative=True)
             if p_horizon < min_horizon:
                 raise pol.error("horizon", f"must be >= mpc.policy.min_horizon = {min_horizon}, got {p_horizon}")
             policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps,
-                                  None if arrival < 0 else arrival, max_failures, model, horizon=p_horizon,
+                                  None if arrival < 0 else arrival, max_failures, model, horizon=p_horizon, d_min=p_dmin,
                                   state_low=p_low, state_high=p_high)
             pol.done()
         r.done()
@@ -147,7 +150,8 @@ class MPCConfig:
         """The problem the receding-horizon policy solves: S~ replaced by ``[mpc.policy.state_bounds]``."""
         from dataclasses import replace
 
-        config = replace(self, horizon=self.policy.horizon or self.horizon)
+        config = replace(self, horizon=self.policy.horizon or self.horizon,
+                         d_min=self.d_min if self.policy.d_min is None else self.policy.d_min)
         if self.policy.state_low is None:
             return config
         return replace(config, state_low=self.policy.state_low, state_high=self.policy.state_high)
