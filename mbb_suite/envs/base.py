@@ -123,7 +123,7 @@ class MBBEnv(gym.Env):
         self._in_goal, self._in_trap = _region_test(self.task.goal), _region_test(self.task.trap)
         self._tilt = math.inf if self.task.tilt_angle is None else float(self.task.tilt_angle)
         self._max_steps = self.task.max_steps
-        self._rewards = {"none": 0.0, **self.task.rewards}
+        self._rewards = dict(self.task.rewards)
         self._inflated_hit = _inflated_centre_test(self.task)
         resolution = self.task.event_resolution
         self._resolve = {"exclusive": self._event_exclusive, "assignment": self._event_assignment}[resolution]
@@ -213,6 +213,7 @@ class MBBEnv(gym.Env):
         if event != "none":
             self._started = False
             return self._observation(state, angle), self._rewards[event], True, False, self._info(state, event)
+        # the common case (no event): the reward 0 and info without lookups
         return self._observation(state, angle), 0.0, False, False, {"state": state, "event": "none", "is_success": False}
 
     def render(self):
@@ -233,14 +234,6 @@ class MBBEnv(gym.Env):
             self._renderer = None
 
     # --- pieces -----------------------------------------------------------------------------------
-    def _event(self, state: np.ndarray, collided: bool) -> str:
-        """The event of a step ending at ``state``; ``collided``: a MuJoCo contact during the step
-        (``step`` runs the same rule on the floats it has already read)."""
-        u, v, angle = float(state[self._u_index]), float(state[self._v_index]), float(state[self._angle_index])
-        if not collided and self._inflated_hit is not None:
-            collided = self._inflated_hit(u, v)
-        return self._resolve(u, v, angle, collided)
-
     def _event_exclusive(self, u: float, v: float, angle: float, collided: bool) -> str:
         """D5: collision -> tilt -> goal -> trap -> timeout; the first that holds wins."""
         if collided:
