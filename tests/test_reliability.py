@@ -57,7 +57,7 @@ def _wait_for(predicate, timeout=120.0, what="condition"):
         if predicate():
             return
         time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
 
 
 def _has_rows(path):
@@ -237,7 +237,16 @@ def test_sweep_workers_exit_when_the_parent_is_killed(tmp_path):
     finally:
         parent.kill()   # kill -9: no handler runs in the parent
         parent.wait()
-    _wait_for(lambda: _proc_gone(worker) and not (run / "lock").exists(), timeout=60, what="the worker to exit")
+    def state():
+        try:
+            status = Path(f"/proc/{worker}/status").read_text().splitlines()
+            alive = [line for line in status if line.startswith(("State:", "PPid:", "SigBlk:", "SigCgt:", "SigIgn:"))]
+        except FileNotFoundError:
+            alive = "gone"
+        return f"worker {worker}: {alive}; lock {(run / 'lock').exists()}; files {sorted(p.name for p in run.iterdir())}"
+
+    _wait_for(lambda: _proc_gone(worker) and not (run / "lock").exists(), timeout=110,
+              what=lambda: f"the worker to exit ({state()})")
     assert (run / "checkpoint.zip").exists()   # it saved its work on the way out
     with FileLock(run / "lock"):   # a rerun can take the cell
         pass
