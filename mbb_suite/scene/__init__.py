@@ -93,9 +93,14 @@ def _add_markers(spec: mujoco.MjSpec, task: task_lib.Task) -> None:
         regions.append(("trap", task.trap))
     for name, region in regions:
         if region.is_disc:
-            cx, cy = region.center
-            world.add_geom(name=f"marker_{name}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                           pos=[cx, cy, 0.5 * _MARKER_THICKNESS], size=[region.radius, 0.5 * _MARKER_THICKNESS, 0],
+            cu, cv = region.center
+            if task.robot.plane == "xy":   # flat on the floor
+                pos, quat = [cu, cv, 0.5 * _MARKER_THICKNESS], [1.0, 0.0, 0.0, 0.0]
+            else:                          # in the x-z plane, just behind the robot: cylinder axis along y
+                s = float(np.sqrt(0.5))
+                pos, quat = [cu, third[0] + 0.5 * _MARKER_THICKNESS, cv], [s, s, 0.0, 0.0]
+            world.add_geom(name=f"marker_{name}", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=pos, quat=quat,
+                           size=[region.radius, 0.5 * _MARKER_THICKNESS, 0],
                            material=name, group=1, contype=0, conaffinity=0)
         else:
             low = np.maximum(region.low, task.arena_low)
