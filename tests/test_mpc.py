@@ -1,7 +1,7 @@
 """MPC (appendix problem (15)): task-file validation, open-loop plans, warm starts, failure reporting,
 closed-loop MPCPolicy in the MuJoCo envs, and the ``mbb-suite mpc`` data command.
 
-The 20-episode closed-loop checks (car >= 90 %, quadrotor >= 80 %) take several minutes on a small
+The 20-episode closed-loop checks (car >= 90 %, quadrotors and Trap-Goal >= 80 %) take several minutes on a small
 machine; they are marked ``slow`` and run with ``make test-slow`` (``pytest -m slow``). By default a
 5-episode version of each runs with the same thresholds.
 """
@@ -156,9 +156,18 @@ def test_mpc_policy_car_v0_5_episodes():
 
 
 def test_mpc_policy_quadrotor_v0_5_episodes():
-    """The appendix expert in the v0 quadrotor (the v0 full system is the reduced model). The matched
-    expert does not solve the v1 quadrotor (docs/fidelity.md): no success threshold for it here."""
+    """The appendix expert in the v0 quadrotor (the v0 full system is the reduced model)."""
     _check(_closed_loop("quadrotor_v0", range(5)), 0.8)
+
+
+def test_mpc_policy_quadrotor_5_episodes():
+    """The v1 quadrotor's matched expert (1.52 kg, thrust [7, 10] N, RK4 plans; 20/20 goals measured)."""
+    _check(_closed_loop("quadrotor", range(5)), 0.8)
+
+
+def test_mpc_policy_trap_goal_5_episodes():
+    """Trap-Goal v1's matched expert (thrust [6.4, 9] N, RK4 plans; 20/20 goals measured)."""
+    _check(_closed_loop("trap_goal", range(5)), 0.8)
 
 
 @SLOW
@@ -171,10 +180,23 @@ def test_mpc_policy_quadrotor_v0_20_episodes():
     _check(_closed_loop("quadrotor_v0", range(20)), 0.8)
 
 
+@SLOW
+def test_mpc_policy_quadrotor_20_episodes():
+    _check(_closed_loop("quadrotor", range(20)), 0.8)
+
+
+@SLOW
+def test_mpc_policy_trap_goal_20_episodes():
+    _check(_closed_loop("trap_goal", range(20)), 0.8)
+
+
 def test_policy_plans_with_the_matched_or_the_appendix_model():
     quad = task_lib.load("quadrotor")
     matched = mpc.MPCPolicy(quad)
     assert matched.model == "matched" and matched.solver.task.params["mass"] == 1.52
+    # ... and its dynamics too (the planning model once took [model]'s 1.25 kg, l = 0.3, drag 0.25)
+    m = matched.solver.model
+    assert (m.mass, m.inertia, m.arm_length, m.drag_linear) == (1.52, 0.131, 0.4, 0.0)
     assert matched.solver.task.action_low.tolist() == [7.0, 7.0] and matched.solver.task.goal.is_disc
     cfg = mpc.MPCConfig.from_task(quad)
     assert matched.solver.horizon == cfg.policy.horizon == 100
@@ -185,8 +207,40 @@ def test_policy_plans_with_the_matched_or_the_appendix_model():
     # the data generator always solves the reduced model with the problem's own S~
     data_solver = mpc.get_solver(quad)
     assert data_solver.task.params["mass"] == 1.25 and data_solver.config.state_high[0] == 4.54
+    assert data_solver.model.mass == 1.25 and data_solver.integrator == "euler"
     with pytest.raises(task_lib.TaskError, match=r"'mpc\.policy\.model'"):
         mpc.MPCConfig.from_task(task_lib.load("quadrotor", ["mpc.policy.model=exact"]))
+
+
+def test_policy_integrator_option():
+    """``[mpc.policy] integrator = "rk4"``: the policy's plans follow one RK4 step per T_s (close to the
+    MuJoCo body), the data generator's problem (15) stays Euler."""
+    quad = task_lib.load("quadrotor")
+    assert mpc.MPCConfig.from_task(quad).policy.integrator == "rk4"
+    assert mpc.MPCConfig.from_task("car").policy.integrator == "euler"      # the default
+    policy = mpc.MPCPolicy(quad)
+    solver = policy.solver
+    assert solver.integrator == "rk4" and mpc.get_solver(quad).integrator == "euler"
+    env = envs.make("quadrotor")
+    _, info = env.reset(seed=0)
+    r = solver.solve(info["state"])
+    assert r.success, r.status
+    np.testing.assert_allclose(r.states[1:], models.rk4_step(solver.model, r.states[:-1], r.actions, quad.dt),
+                               atol=1e-6)
+    # One-step prediction error against MuJoCo along the plan (Euler's is ~10x larger).
+    err = []
+    s = info["state"]
+    for k in range(20):
+        _, _, done, _, info = env.step(policy.to_normalized(r.actions[k]))
+        err.append(np.abs(info["state"] - models.rk4_step(solver.model, s, r.actions[k], quad.dt)).max())
+        s = info["state"]
+        assert not done
+    env.close()
+    assert max(err) < 0.01, err
+    with pytest.raises(task_lib.TaskError, match=r"'mpc\.policy\.integrator'"):
+        mpc.MPCConfig.from_task(task_lib.load("quadrotor", ["mpc.policy.integrator=rk5"]))
+    euler = mpc.MPCPolicy(task_lib.load("quadrotor", ["mpc.policy.integrator=euler"]))
+    assert euler.solver.integrator == "euler"
 
 
 def test_policy_reset_and_action_mapping():

@@ -31,6 +31,8 @@ reads and checks them. Layout::
     d_min = 0.3                   # safety distance of the policy's solves (default: mpc.d_min)
     model = "appendix"            # plan with the reduced model ([model]) or "matched": the full system's
                                   # parameters, action range, goal and obstacles ([robot], [action], ...)
+    integrator = "euler"          # discretisation of the policy's solves: "euler" (problem (15)) or "rk4"
+                                  # (one RK4 step per T_s, input held: the MuJoCo body's zero-order hold)
     [mpc.policy.state_bounds]     # optional: S~ of the policy's solves (e.g. the full system's collision margins)
 
 The dataset generator (``mbb-suite mpc``) always solves the reduced model: the terminal set Gamma_3 is
@@ -64,6 +66,7 @@ class PolicyConfig:
     d_min: float | None = None               # safety distance of the policy's solves (None: mpc.d_min)
     state_low: np.ndarray | None = None      # S~ of the policy's solves (None: the problem's)
     state_high: np.ndarray | None = None
+    integrator: str = "euler"                # "euler" (problem (15)) or "rk4" (policy solves only)
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,9 @@ class MPCConfig:
             model = pol.string("model", "appendix")
             if model not in ("appendix", "matched"):
                 raise pol.error("model", f"expected 'appendix' or 'matched', got {model!r}")
+            integrator = pol.string("integrator", "euler")
+            if integrator not in ("euler", "rk4"):
+                raise pol.error("integrator", f"expected 'euler' or 'rk4', got {integrator!r}")
             p_low = p_high = None
             if "state_bounds" in pol.table:
                 p_low, p_high = _state_bounds(pol, task)
@@ -135,7 +141,7 @@ class MPCConfig:
                 raise pol.error("horizon", f"must be >= mpc.policy.min_horizon = {min_horizon}, got {p_horizon}")
             policy = PolicyConfig(replan, warm_iter, shrinking, min_horizon, free_steps,
                                   None if arrival < 0 else arrival, max_failures, model, horizon=p_horizon, d_min=p_dmin,
-                                  state_low=p_low, state_high=p_high)
+                                  state_low=p_low, state_high=p_high, integrator=integrator)
             pol.done()
         r.done()
 

@@ -19,13 +19,15 @@ def get_solver(task: "str | task_lib.Task", horizon: int | None = None, max_iter
                warm_max_iter: int | None = None, model: str = "appendix", policy: bool = False) -> MPCSolver:
     """A cached :class:`MPCSolver` (building one takes ~0.5-1 s; it is reused across policies).
     ``model``: plan with the reduced model or the ``matched`` full system; ``policy``: the problem of
-    the receding-horizon policy (``[mpc.policy.state_bounds]`` in place of S~)."""
+    the receding-horizon policy (``[mpc.policy.state_bounds]`` in place of S~, ``[mpc.policy]
+    integrator`` in place of Euler)."""
     task = task_lib.load(task)
     key = (task.hash, task.source, horizon, max_iter, warm_max_iter, model, policy)
     if key not in _SOLVERS:
         config = MPCConfig.from_task(task)
         _SOLVERS[key] = MPCSolver(task, config=config.for_policy() if policy else config, horizon=horizon,
-                                  max_iter=max_iter, warm_max_iter=warm_max_iter, model=model)
+                                  max_iter=max_iter, warm_max_iter=warm_max_iter, model=model,
+                                  integrator=config.policy.integrator if policy else "euler")
     return _SOLVERS[key]
 
 
@@ -63,9 +65,9 @@ class MPCPolicy:
 
     ``free_steps = j`` (task file: car 1, quadrotor 2) drops S~ and the obstacle constraints at the
     first j steps of every policy solve: those positions are fixed by the measured state (p_0; for
-    the quadrotor's Euler model p_1 = p_0 + T_s v_0 too), so the constraints there decide nothing
-    but make the whole problem infeasible whenever the full system ends a step a little inside the
-    d_min margin the plan was hugging. (``MPCSolver.solve`` keeps them by default, as in (15).)
+    the quadrotor's Euler model p_1 = p_0 + T_s v_0 too, with ``integrator = "rk4"`` nearly so), so
+    the constraints there decide nothing but make the whole problem infeasible whenever the full
+    system ends a step a little inside the d_min margin the plan was hugging. (``MPCSolver.solve`` keeps them by default, as in (15).)
 
     Failures: a failed warm solve is retried warm with the horizon doubled (the deadline moves: the
     full system lags the model); if that fails too, the policy replays the last successful plan and

@@ -5,7 +5,9 @@ NLP parameters are the initial state and the per-step cost weights. Constraints,
 order matters for shifting the multipliers of a warm start):
 
 1. ``s_0 = s_initial``;
-2. Euler dynamics ``s_{k+1} = s_k + T_s f(s_k, a_k)``, k = 0..H-1, with ``T_s = task.dt``;
+2. Euler dynamics ``s_{k+1} = s_k + T_s f(s_k, a_k)``, k = 0..H-1, with ``T_s = task.dt`` (the
+   receding-horizon policy may ask for ``integrator = "rk4"``, one RK4 step per T_s with the input
+   held: ``[mpc.policy] integrator``; problem (15) and the dataset generator keep Euler);
 3. for every step k = 0..H and obstacle m: ``(A p_k - b)^T lambda_k^(m) >= d_min`` and
    ``||A^T lambda_k^(m)||_2^2 <= 1`` (the squared norm: the same set, smooth at 0);
 4. Gamma_3 at the last step: the goal disc ``||p - c||^2 <= r^2`` and, for the car's free heading,
@@ -89,9 +91,13 @@ class MPCSolver:
     def __init__(self, task: "str | task_lib.Task", config: MPCConfig | None = None, horizon: int | None = None,
                  max_iter: int | None = None, warm_max_iter: int | None = None,
                  ipopt_options: dict | None = None, warm_ipopt_options: dict | None = None,
-                 model: str = "appendix"):
+                 model: str = "appendix", integrator: str = "euler"):
         if model not in ("appendix", "matched"):
             raise ValueError(f"model must be 'appendix' (the reduced model) or 'matched', got {model!r}")
+        if integrator not in ("euler", "rk4"):
+            raise ValueError(f"integrator must be 'euler' (problem (15)) or 'rk4', got {integrator!r}")
+        self.integrator = integrator
+        self._step_fn = models.euler_step if integrator == "euler" else models.rk4_step
         # The reduced model ([model]: parameters, Delta, Gamma_3, obstacles), or the full system's (matched).
         self.task = task_lib.load(task).reduced(matched=model == "matched")
         self.model_kind = model
@@ -99,7 +105,9 @@ class MPCSolver:
         self.horizon = int(horizon if horizon is not None else self.config.horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
-        self.model = models.from_task(self.task)
+        # The planning model's parameters: from_task(task) would re-apply [model] (the reduced model's
+        # mass, inertia, arm, drag) to the full task, so the matched planner asks for them explicitly.
+        self.model = models.from_task(self.task, matched=model == "matched")
         self.n = self.task.state_dim
         self.boxes = obstacle_boxes(self.task, self.config)
         self.M = len(self.boxes)
@@ -108,6 +116,10 @@ class MPCSolver:
         self._extra_options = dict(ipopt_options or {})
         self._warm_options = dict(warm_ipopt_options or {})
         self._build()
+
+    def step(self, s, a):
+        """One step of the planning model's discretisation (Euler, or RK4 for ``integrator = "rk4"``)."""
+        return self._step_fn(self.model, s, a, self.task.dt)
 
     # ------------------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -135,7 +147,7 @@ class MPCSolver:
 
         g = [X[:, 0] - s_init]
         for k in range(H):
-            g.append(X[:, k + 1] - models.euler_step(self.model, X[:, k], U[:, k], task.dt))
+            g.append(X[:, k + 1] - self.step(X[:, k], U[:, k]))
         b = [np.array([-lo[0], hi[0], -lo[1], hi[1]]) for lo, hi in self.boxes]
         for k in range(H + 1):
             for m in range(M):
@@ -248,7 +260,7 @@ class MPCSolver:
         U[K:] = mid
         L[K + 1:] = 0.0
         for k in range(K, self.horizon):
-            X[k + 1] = models.euler_step(self.model, X[k], U[k], self.task.dt)
+            X[k + 1] = self.step(X[k], U[k])
 
     def initial_guess(self, s0: np.ndarray, horizon: int | None = None, waypoints: np.ndarray | None = None) -> np.ndarray:
         """Cold-start guess: a path from ``p0`` through ``guess_waypoints`` to ``p_ref`` at uniform speed,
@@ -295,7 +307,7 @@ class MPCSolver:
 
     def shifted(self, result: MPCResult, shift: int = 1, horizon: int | None = None):
         """Primal-dual start for horizon ``horizon`` (default: the result's) from a previous solution
-        advanced by ``shift`` steps: inputs held and states extrapolated with the Euler model at the
+        advanced by ``shift`` steps: inputs held and states extrapolated with the planning model at the
         end, duals and multipliers shifted block-wise, the terminal multipliers moved to the new K."""
         H, n, M = self.horizon, self.n, self.M
         K_old = result.horizon
@@ -315,7 +327,7 @@ class MPCSolver:
         if K > k_end:
             U[k_end:K] = result._w[self._nx:self._nx + self._nu].reshape(H, 2)[K_old - 1]
             for k in range(k_end, K):
-                X[k + 1] = models.euler_step(self.model, X[k], U[k], self.task.dt)
+                X[k + 1] = self.step(X[k], U[k])
             L[k_end + 1:K + 1] = L[k_end]
         self._fill_tail(X, U, L, K)
         w0 = self._pack(X, U, L)
