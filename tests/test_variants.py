@@ -64,5 +64,8 @@ def test_set_reaches_every_task_command(tmp_path, capsys):
         args = parser.parse_args([command, "--task", "car", "--set", "robot.base=wheels"]
                                  + {"render": ["--out", "x.png"]}.get(command, []))
         assert args.set == ["robot.base=wheels"], command
+    assert cli.main(["scene", "--task", "car", "--set", "robot.bass=wheels"]) == 2      # a user error: one line
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "robot.bass" in err and err.count("\n") == 1
     with pytest.raises(task_lib.TaskError, match=r"robot\.bass"):
-        cli.main(["scene", "--task", "car", "--set", "robot.bass=wheels"])
+        cli.main(["--debug", "scene", "--task", "car", "--set", "robot.bass=wheels"])
