@@ -69,3 +69,18 @@ def test_set_reaches_every_task_command(tmp_path, capsys):
     assert err.startswith("error:") and "robot.bass" in err and err.count("\n") == 1
     with pytest.raises(task_lib.TaskError, match=r"robot\.bass"):
         cli.main(["--debug", "scene", "--task", "car", "--set", "robot.bass=wheels"])
+
+
+def test_sweep_files_list_task_variants(tmp_path):
+    from mbb_suite.experiments.sweep import load_sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text('name = "v"\ntasks = ["car", {task = "car", set = ["timing.max_steps=50"]}]\nalgos = ["ppo"]\n'
+                    'variants = ["baseline"]\nseeds = [0]\ntimesteps = 256\n')
+    cells = load_sweep(path).cells(out=str(tmp_path))
+    assert [c.task_set for c in cells] == [(), ("timing.max_steps=50",)]
+    assert cells[0].run_dir() != cells[1].run_dir() and cells[1].load_task().max_steps == 50
+    path.write_text('name = "v"\ntasks = [{task = "car", set = ["timing.max_steps"]}]\nalgos = ["ppo"]\n'
+                    'variants = ["baseline"]\nseeds = [0]\n')
+    with pytest.raises(task_lib.TaskError, match=r"'tasks\[0\]\.set'.*key=value"):
+        load_sweep(path)

@@ -1,7 +1,10 @@
 """``mbb-suite sweep FILE``: run the cells of a sweep file on this machine or on a Ray cluster.
 
 A sweep file (TOML, see ``baselines/sweeps/``) lists ``tasks`` x ``algos`` x ``variants`` x ``lams``
-x ``seeds`` and the ``timesteps`` budget; every combination is a cell of :mod:`runner`
+x ``seeds`` and the ``timesteps`` budget; every combination is a cell of :mod:`runner`. A ``tasks``
+entry is a task name or path, or a task variant as an inline table
+``{task = "quadrotor", set = ["robot.mass=1.25", "action.low=[5, 5]"]}`` (the ``--set`` overrides of
+``mbb-suite train``; its cells go to ``<out>/<task>-set-<hash>/``)
 (TD3 cells ignore ``lams``; TD3 has no "update" variants, so those combinations are skipped). Cells
 already finished are skipped, a killed one resumes, and a failing cell is reported without stopping
 the others.
@@ -38,7 +41,7 @@ from mbb_suite.task import TaskError, _Reader, read_toml
 class Sweep:
     name: str
     path: Path
-    tasks: tuple[str, ...]
+    tasks: tuple   # of task names/paths or (task, overrides) pairs
     algos: tuple[str, ...]
     variants: tuple[str, ...]
     lams: tuple[float, ...]
@@ -56,14 +59,16 @@ class Sweep:
     def cells(self, out: str | None = None) -> list[RunConfig]:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
         cells = []
-        for task in self.tasks:
+        for entry in self.tasks:
+            task, task_set = (entry, ()) if isinstance(entry, str) else (entry[0], tuple(entry[1]))
             for algo in self.algos:
                 for variant in self.variants:
                     if algo == "td3" and variant.endswith("-update"):
                         continue
                     for lam in self.lams if algo == "ppo" else (1.0,):
                         for seed in self.seeds:
-                            cells.append(RunConfig(task=task, algo=algo, variant=variant, lam=lam, seed=seed,
+                            cells.append(RunConfig(task=task, task_set=task_set, algo=algo, variant=variant,
+                                                   lam=lam, seed=seed,
                                                    timesteps=self.timesteps, out=out or self.out,
                                                    eval_every=self.eval_every, eval_episodes=self.eval_episodes,
                                                    snapshot_iterations=self.snapshot_iterations,
@@ -72,6 +77,37 @@ class Sweep:
                                                    gradient_probe=self.gradient_probe,
                                                    overrides=dict(self.overrides.get(algo, {}))))
         return cells
+
+
+def _task_entries(r: _Reader) -> tuple:
+    """``tasks``: names/paths, or ``{task = ..., set = [...]}`` variants; the overrides' syntax is checked
+    now, the task itself when its cells run (a broken task file fails its cells, not the sweep)."""
+    from mbb_suite import task as task_lib
+
+    value = r._raw("tasks")
+    if not isinstance(value, list) or not value:
+        raise r.error("tasks", f"expected a non-empty list of task names or {{task = ..., set = [...]}} tables, got {value!r}")
+    entries = []
+    for i, entry in enumerate(value):
+        if isinstance(entry, str):
+            ref, sets = entry, ()
+        elif isinstance(entry, dict):
+            item = _Reader(r.file, entry, f"tasks[{i}].")
+            ref = item.string("task")
+            sets = item._raw("set", [])
+            if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
+                raise item.error("set", f"expected a list of 'key=value' strings, got {sets!r}")
+            item.done()
+            sets = tuple(sets)
+        else:
+            raise r.error(f"tasks[{i}]", f"expected a task name or a {{task = ..., set = [...]}} table, got {entry!r}")
+        for text in sets:
+            try:
+                task_lib.parse_override(text)
+            except task_lib.TaskError as exc:
+                raise r.error(f"tasks[{i}].set", str(exc)) from None
+        entries.append(ref if not sets else (ref, sets))
+    return tuple(entries)
 
 
 def load_sweep(path: "str | Path") -> Sweep:
@@ -91,7 +127,7 @@ def load_sweep(path: "str | Path") -> Sweep:
     from mbb_suite.rl.ppo import VARIANTS
 
     name = r.string("name", path.stem)
-    tasks = strings("tasks")
+    tasks = _task_entries(r)
     algos = strings("algos", {"ppo", "td3"})
     variants = strings("variants", set(VARIANTS))
     lams = tuple(float(v) for v in r.vector("lams", default=[1.0]))
