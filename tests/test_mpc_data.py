@@ -172,3 +172,12 @@ def test_infeasible_trajectories_kept_with_no_feasible_only(tmp_path):
     assert meta["counts"]["rows"] + meta["counts"]["rays_dropped"] == d["lengths"][0] == meta["counts"]["rows_labelled"]
     labels, _ = data.label_trajectory("car", d["states"][0], GAMMA)
     np.testing.assert_allclose(d["labels"], labels[d["step"]])
+
+
+def test_labels_use_the_reduced_models_collision_geometry():
+    """The v1 quadrotor is 0.46 m wide, the appendix frame 0.36 m: the MPC's S~ allows |x| <= 4.54, and
+    its labels must not call those states collisions."""
+    quad = task_lib.load("quadrotor")
+    state = np.array([[4.5, 0.0, 3.0, 0.0, 0.0, 0.0]])
+    assert data.state_events(quad, state).tolist() == ["none"]
+    assert data.state_events(quad, np.array([[4.6, 0.0, 3.0, 0.0, 0.0, 0.0]])).tolist() == ["collision"]

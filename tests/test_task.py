@@ -71,7 +71,8 @@ def test_v1_tasks_are_the_reference_full_systems():
 def test_reduced_view_swaps_in_the_model():
     quad = task_lib.load("quadrotor")
     r = quad.reduced()
-    assert r.params["mass"] == 1.25 and r.params["radius"] == quad.params["radius"]
+    assert r.params["mass"] == 1.25 and quad.params["radius"] == 0.46
+    assert r.params["radius"] == 0.36       # the appendix frame: MPC labels and S~ (|x| <= 4.9 - 0.36) agree
     assert r.action_low.tolist() == [5, 5] and r.goal is quad.model.goal and r.obstacles == quad.model.obstacles
     assert r.reduced().params == r.params                       # idempotent
     assert quad.reduced(matched=True) is quad

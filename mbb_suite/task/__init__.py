@@ -68,7 +68,8 @@ ROBOTS: dict[str, RobotSpec] = {
         4,
         ("radius", "mass", "inertia", "arm_length", "drag_linear", "drag_angular", "gravity"),
         "xz",
-        model_parameters=("mass", "inertia", "arm_length", "drag_linear", "drag_angular", "gravity"),
+        # radius: the half-span the reduced model's collision labels use (MPC data, free starts)
+        model_parameters=("mass", "inertia", "arm_length", "drag_linear", "drag_angular", "gravity", "radius"),
     ),
 }
 
