@@ -1,8 +1,11 @@
 """The MPC value dataset (paper_spec §5.2): solve problem (15) from sampled starts, label every state
 with its discounted sparse return, render the rays there, save one ``.npz``.
 
-``mbb-suite mpc --task car --n 400 --seed 0 --gamma 0.998 --workers 2 --out baselines/mpc_car.npz``
-(:func:`add_mpc_parser`; Python: :func:`generate`). Pipeline, per start ``i`` (all starts are drawn
+``mbb-suite mpc --task car --n 400 --seed 0 --gamma 0.998 --workers 2`` writes ``<data>/mpc_car.npz``,
+``<data>`` being ``$MBB_DATA`` if set, else ``./data``; an existing file in the shipped ``baselines/``
+is only replaced with ``--out`` there and ``--force`` (:func:`add_mpc_parser`; Python:
+:func:`generate`). The metadata records ``payload_sha256`` of the arrays (:func:`save_dataset`).
+Pipeline, per start ``i`` (all starts are drawn
 up front from ``seed``, so the dataset does not depend on the worker count or the chunking):
 
 1. :func:`sample_starts` -- ``n`` starts uniform in the task's free space where the MPC can start
@@ -289,10 +292,15 @@ def _single_threaded_children():
 
 
 def save_dataset(path: "str | Path", arrays: dict, metadata: dict) -> Path:
-    """Write ``arrays`` plus the JSON ``metadata`` to ``path`` (``.npz``) atomically."""
+    """Write ``arrays`` plus the JSON ``metadata`` to ``path`` (``.npz``) atomically; the metadata gets
+    ``payload_sha256`` of the arrays (:func:`mbb_suite.vi.npz_sha256`)."""
+    from mbb_suite.vi import CHECKSUM_KEY, npz_sha256
+
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    metadata = dict(_jsonable(metadata), **{CHECKSUM_KEY: npz_sha256(arrays)})
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays, metadata=np.array(json.dumps(_jsonable(metadata), sort_keys=True)))
+            np.savez(fh, **arrays, metadata=np.array(json.dumps(metadata, sort_keys=True)))
     return Path(path)
 
 
@@ -492,7 +500,10 @@ def add_mpc_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``mbb-suite mpc`` on an argparse subparsers object."""
     p = subparsers.add_parser(
         "mpc", help="MPC value dataset: solve problem (15) from sampled free starts, label the states with "
-                    "their discounted return, render the rays, save an .npz (resumable)")
+                    "their discounted return, render the rays, save an .npz (resumable)",
+        description="Writes <data>/mpc_<task>.npz by default, <data> being $MBB_DATA if set, else ./data; the "
+                    "shipped baselines/ are only written with an explicit --out there, and an existing file "
+                    "there is only replaced with --force.")
     p.add_argument("--task", default="car", help="task name (car, quadrotor, trap_goal) or path to a .toml")
     p.add_argument("--n", type=int, default=400, help="number of starts (paper: 400 car, 800 quadrotor)")
     p.add_argument("--seed", type=int, default=0)
@@ -504,7 +515,10 @@ def add_mpc_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--region", choices=["free", "start"], default="free",
                    help="starts uniform over the free space (default) or the env's start box")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--out", default=None, help="output .npz (default baselines/mpc_<task>.npz)")
+    p.add_argument("--out", default=None,
+                   help="output .npz (default <data>/mpc_<task>.npz, <data> = $MBB_DATA or ./data)")
+    p.add_argument("--force", action="store_true",
+                   help="allow --out to replace an existing shipped dataset in baselines/")
     p.set_defaults(func=run_mpc)
     return p
 
@@ -515,12 +529,10 @@ def run_mpc(args) -> int:
     check_int("--workers", getattr(args, "workers", None), 1, optional=True)
     check_int("--chunk-size", getattr(args, "chunk_size", 10), 1)
     check_number("--gamma", getattr(args, "gamma", 0.998), 0.0, 1.0, low_open=True)
-    task = task_lib.load(args.task)
-    out = args.out
-    if out is None:
-        from mbb_suite.paths import data_dir
+    from mbb_suite import paths
 
-        out = data_dir("baselines") / f"mpc_{task.name}.npz"
+    task = task_lib.load(args.task)
+    out = paths.output_path(args.out, f"mpc_{task.name}.npz", getattr(args, "force", False))
     t0 = time.perf_counter()
     path = generate(task, out, args.n, seed=args.seed, gamma=getattr(args, "gamma", 0.998),
                     workers=getattr(args, "workers", None), chunk_size=getattr(args, "chunk_size", 10),

@@ -15,10 +15,20 @@ Every artifact records the resolved task it was built for (``metadata["task_toml
 ``gamma``, a mismatch raises ``ValueError`` naming the field: a grid is valid for every task with the
 same ``model_hash`` (reduced model and its sets, arena, rewards, dt), an MLP for every task with the
 same ``value_hash`` (that plus the scene its rays see), so ``car`` and ``car_v0`` share artifacts.
+
+Integrity: every artifact records ``metadata["payload_sha256"]``, the sha256 of its payload -- for a
+``.pt`` the state_dict tensors (names in sorted order, each with its dtype, shape and bytes) plus
+``obs_dim`` and ``hidden`` (:func:`mlp_sha256`); for an ``.npz`` every array but ``metadata``
+(:func:`mbb_suite.vi.npz_sha256`). :func:`save_mlp`, :func:`mbb_suite.vi.save` and
+``mbb_suite.mpc.data.save_dataset`` write it; :func:`load` and :func:`read_metadata` verify it and
+raise ``ValueError`` naming the file on a mismatch ("payload checksum mismatch: the file is corrupt or
+was edited") and on a truncated or unreadable file. An artifact without a checksum (written before
+checksums existed) is loaded with a ``UserWarning`` asking to re-save it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -31,7 +41,7 @@ from mbb_suite import task as task_lib
 from mbb_suite._io import atomic_path
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
-__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "read_metadata", "save_mlp", "check_metadata",
+__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "read_metadata", "save_mlp", "check_metadata", "mlp_sha256",
            "sample_free_states", "render_observations", "successor_ranking"]
 
 
@@ -99,31 +109,73 @@ def check_metadata(metadata: dict, source: str, task=None, gamma: float | None =
                          f"(V^M must be discounted like the RL objective, D6)")
 
 
+MLP_FORMAT = "mbb-suite/mlp-value/1"
+
+
+def mlp_sha256(state_dict: dict, obs_dim: int, hidden) -> str:
+    """sha256 of an MLP artifact's payload: ``obs_dim``, ``hidden``, then every state_dict tensor in
+    sorted name order as its name, dtype, shape and C-order bytes (CPU)."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"obs_dim": int(obs_dim), "hidden": [int(n) for n in hidden]}, sort_keys=True).encode())
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous()
+        h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
 def save_mlp(path: "str | Path", model: MLPValue, metadata: dict) -> Path:
-    """Save an MLP V^M with its metadata (atomic)."""
+    """Save an MLP V^M with its metadata and payload checksum ``payload_sha256`` (atomic)."""
+    from mbb_suite.vi import CHECKSUM_KEY
+
     for key in ("task", "value_hash", "task_toml", "gamma", "dt", "source"):
         if key not in metadata:
             raise ValueError(f"V^M metadata needs {key!r}")
-    payload = {"format": "mbb-suite/mlp-value/1", "obs_dim": model.obs_dim, "hidden": list(model.hidden),
-               "state_dict": model.state_dict(), "metadata": json.loads(json.dumps(metadata))}
+    state_dict = model.state_dict()
+    metadata = dict(json.loads(json.dumps(metadata)))
+    metadata[CHECKSUM_KEY] = mlp_sha256(state_dict, model.obs_dim, model.hidden)
+    payload = {"format": MLP_FORMAT, "obs_dim": model.obs_dim, "hidden": list(model.hidden),
+               "state_dict": state_dict, "metadata": metadata}
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
     return Path(path)
 
 
+def _read_pt(path: Path) -> dict:
+    """The verified payload of a ``.pt`` MLP artifact: ``ValueError`` naming the file when it is
+    unreadable (truncated, not a torch file), not an mbb-suite V^M, or fails its checksum."""
+    from mbb_suite.vi import verify_checksum
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:   # torch raises OSError, RuntimeError, EOFError, UnpicklingError, ... on damage
+        raise ValueError(f"{path}: unreadable V^M artifact (truncated or not a torch file): "
+                         f"{type(exc).__name__}: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != MLP_FORMAT:
+        raise ValueError(f"{path}: field 'format': not an mbb-suite MLP V^M artifact")
+    for key in ("obs_dim", "hidden", "state_dict", "metadata"):
+        if key not in payload:
+            raise ValueError(f"{path}: field {key!r}: missing from the artifact")
+    try:
+        actual = mlp_sha256(payload["state_dict"], payload["obs_dim"], payload["hidden"])
+    except (TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise ValueError(f"{path}: field 'state_dict': malformed ({exc})") from exc
+    verify_checksum(path, payload["metadata"], actual)
+    return payload
+
+
 def read_metadata(path: "str | Path") -> dict:
-    """The metadata of a V^M artifact (``.npz`` grid or ``.pt`` MLP) without building it."""
+    """The metadata of a V^M artifact (``.npz`` grid or ``.pt`` MLP) without building it (the file is
+    read and its checksum verified)."""
     path = Path(path)
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            if "metadata" not in data.files:
-                raise ValueError(f"{path}: field 'metadata': missing from the artifact")
-            return json.loads(str(data["metadata"]))
+        from mbb_suite import vi
+
+        return vi.read_npz_artifact(path)[1]
     if path.suffix == ".pt":
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(payload, dict) or payload.get("format") != "mbb-suite/mlp-value/1":
-            raise ValueError(f"{path}: field 'format': not an mbb-suite MLP V^M artifact")
-        return payload["metadata"]
+        return _read_pt(path)["metadata"]
     raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
 
 
@@ -149,9 +201,7 @@ def load(path: "str | Path", task=None, gamma: float | None = None) -> ValueFunc
         loaded = _artifact_task(metadata, path, task)
         return GridValue(vi.load(path, loaded, gamma), loaded.obs_dim)
     if path.suffix == ".pt":
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-        if payload.get("format") != "mbb-suite/mlp-value/1":
-            raise ValueError(f"{path}: field 'format': not an mbb-suite MLP V^M artifact")
+        payload = _read_pt(path)
         check_metadata(payload["metadata"], str(path), task, gamma)
         model = MLPValue(payload["obs_dim"], tuple(payload["hidden"]))
         model.load_state_dict(payload["state_dict"])

@@ -4,6 +4,12 @@ VI source: ``n`` states drawn uniformly from the VI grid box, rejecting those wh
 obstacle or a wall; each is labelled with the VI value (grid interpolation) and its 8 rays are cast
 in the MuJoCo scene with the robot teleported there (paper_spec §6). MPC source: the ``.npz`` that
 ``mbb-suite mpc`` writes (observations with rendered rays and discounted-return labels).
+
+Default paths (``<data>`` is ``$MBB_DATA`` if set, else ``./data``, :func:`mbb_suite.paths.user_data_dir`):
+the VI grid is ``<data>/vi_<task>.npz`` if it exists, else the shipped ``baselines/vi_<task>.npz``;
+the MPC dataset is ``<data>/mpc_<task>.npz``; the network is written to
+``<data>/vm_<source>_<task>.pt``. A shipped artifact in ``baselines/`` is only written with an
+explicit ``--out`` there, and only replaced with ``--force`` too.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import numpy as np
 
 import mbb_suite
 from mbb_suite import task as task_lib
-from mbb_suite.paths import data_dir
+from mbb_suite import paths
 from mbb_suite.value import fit_mlp, render_observations, sample_free_states, save_mlp
 
 
@@ -49,15 +55,20 @@ def mpc_dataset(path: "str | Path", task, gamma: float | None = None) -> tuple[n
 
 
 def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, data_path=None, n: int = 50_000,
-        epochs: int = 300, seed: int = 0, gamma: float = 0.998, progress: bool = True) -> tuple[Path, dict]:
+        epochs: int = 300, seed: int = 0, gamma: float = 0.998, progress: bool = True,
+        force: bool = False) -> tuple[Path, dict]:
+    """Fit the MLP V^M and save it (default paths in the module docstring); returns ``(path, metrics)``."""
     task = task_lib.load(task)
     start = time.time()
+    if source not in ("vi", "mpc"):
+        raise ValueError(f"unknown V^M source {source!r}, expected 'vi' or 'mpc'")
+    out = paths.output_path(out, f"vm_{source}_{task.name}.pt", force)   # refused before any work
     if source == "vi":
-        vi_path = Path(vi_path or data_dir("baselines") / f"vi_{task.name}.npz")
+        vi_path = Path(vi_path) if vi_path else paths.find_input(f"vi_{task.name}.npz")
         obs, labels, origin = vi_dataset(vi_path, task, n, seed, gamma, progress)
         origin_path = vi_path
     elif source == "mpc":
-        data_path = Path(data_path or data_dir("baselines") / f"mpc_{task.name}.npz")
+        data_path = Path(data_path) if data_path else paths.find_input(f"mpc_{task.name}.npz", shipped=False)
         obs, labels, origin = mpc_dataset(data_path, task, gamma)
         origin_path = data_path
     else:
@@ -67,22 +78,26 @@ def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, dat
                 "task_toml": task.source, "gamma": gamma, "dt": task.dt, "source": source,
                 "origin": str(origin_path), "origin_metadata": origin, "n_samples": int(len(labels)),
                 "fit": metrics, "seconds": round(time.time() - start, 1), "version": mbb_suite.__version__}
-    out = Path(out or data_dir("baselines") / f"vm_{source}_{task.name}.pt")
     save_mlp(out, model, metadata)
     return out, metrics
 
 
 def add_fit_parser(subparsers) -> None:
-    p = subparsers.add_parser("fit", help="train the MLP V^M on VI samples or a labelled MPC dataset")
+    p = subparsers.add_parser("fit", help="train the MLP V^M on VI samples or a labelled MPC dataset",
+                              description="Train the MLP V^M. <data> is $MBB_DATA if set, else ./data: the "
+                                          "network goes to <data>/vm_<source>_<task>.pt by default; the "
+                                          "shipped baselines/ are only written with an explicit --out there, "
+                                          "and an existing file there is only replaced with --force.")
     p.add_argument("--task", required=True)
     p.add_argument("--source", choices=["vi", "mpc"], default="vi")
-    p.add_argument("--vi", help="VI artifact (default baselines/vi_<task>.npz)")
-    p.add_argument("--data", help="MPC dataset (default baselines/mpc_<task>.npz)")
+    p.add_argument("--vi", help="VI artifact (default <data>/vi_<task>.npz, else the shipped baselines/vi_<task>.npz)")
+    p.add_argument("--data", help="MPC dataset (default <data>/mpc_<task>.npz)")
     p.add_argument("--n", type=int, default=50_000, help="VI samples (paper: 50,000 for the car)")
     p.add_argument("--epochs", type=int, default=300)
     p.add_argument("--gamma", type=float, default=0.998)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="default baselines/vm_<source>_<task>.pt")
+    p.add_argument("--out", help="output .pt (default <data>/vm_<source>_<task>.pt, <data> = $MBB_DATA or ./data)")
+    p.add_argument("--force", action="store_true", help="allow --out to replace an existing shipped artifact in baselines/")
     p.set_defaults(func=_run_fit)
 
 
@@ -97,7 +112,7 @@ def _run_fit(args) -> int:
 
     torch.set_num_threads(1)   # a 64-64 MLP gains nothing from threads; two oversubscribe 2 cores
     out, m = fit(args.task, args.source, args.out, vi_path=args.vi, data_path=args.data, n=args.n,
-                 epochs=args.epochs, seed=args.seed, gamma=args.gamma)
+                 epochs=args.epochs, seed=args.seed, gamma=args.gamma, force=getattr(args, "force", False))
     print(f"V^M fit on {m['n_train']} samples: train MSE {m['train_mse']:.1f} R^2 {m['train_r2']:.3f} | "
           f"held-out ({m['n_test']}) MSE {m['test_mse']:.1f} R^2 {m['test_r2']:.3f}")
     print(f"wrote {out}")

@@ -30,17 +30,24 @@ its states and actions; the block order alternates every sweep). When a sweep ch
 ``max |T V − V|``; the solve stops when that is below ``tolerance`` too, and the residual is saved.
 
 Artifacts are ``.npz`` files (written atomically) holding the axes, the values, the node events, the
-convergence history and JSON metadata; :func:`load` refuses an artifact of another task hash or γ.
+convergence history and JSON metadata, which records ``payload_sha256``, the sha256 of every array but
+``metadata`` (:func:`npz_sha256`); :func:`load` refuses an artifact of another task hash or γ, a
+truncated file and a checksum mismatch (``ValueError`` naming the file), and loads one without a
+checksum (older files) with a warning. ``mbb-suite vi`` writes ``<data>/vi_<task>.npz`` by default,
+``<data>`` being ``$MBB_DATA`` if set, else ``./data``; it never replaces the shipped
+``baselines/vi_<task>.npz`` unless given ``--out`` there and ``--force``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
 import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -57,6 +64,7 @@ from mbb_suite.vi import _kernels
 __all__ = [
     "EVENTS", "Grid", "VISettings", "VIResult", "read_settings", "classify", "solve", "bellman_residual",
     "save", "load", "greedy_policy", "add_vi_parser", "run_vi", "DEFAULT_GAMMA",
+    "npz_sha256", "read_npz", "read_npz_artifact", "save_npz", "verify_checksum", "CHECKSUM_KEY",
 ]
 
 DEFAULT_GAMMA = 0.998            # PPO's discount (D8); TD3 uses 0.99
@@ -500,18 +508,76 @@ def bellman_residual(result: VIResult, task: "str | Path | task_lib.Task") -> fl
 
 # --- artifacts ----------------------------------------------------------------------------------
 
-def save(result: VIResult, path: "str | Path") -> Path:
-    """Write ``result`` to ``path`` (``.npz``) atomically: a temp file beside it, then ``os.replace``."""
+CHECKSUM_KEY = "payload_sha256"
+
+
+def npz_sha256(arrays: dict) -> str:
+    """sha256 of an ``.npz`` artifact's payload: every array except ``metadata``, in name order, each
+    as its name, dtype, shape and C-order bytes."""
+    h = hashlib.sha256()
+    for name in sorted(k for k in arrays if k != "metadata"):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def read_npz(path: "str | Path") -> dict:
+    """All arrays of an ``.npz`` artifact, read eagerly (``allow_pickle=False``). A truncated or
+    otherwise unreadable file raises ``ValueError`` naming the path."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise
+    except Exception as exc:   # what np.load raises on a damaged file: BadZipFile, EOFError, OSError, ValueError, ...
+        raise ValueError(f"{path}: unreadable artifact (truncated or not an .npz file): "
+                         f"{type(exc).__name__}: {exc}") from exc
+
+
+def verify_checksum(path: "str | Path", metadata: dict, actual: str) -> None:
+    """Refuse a payload whose sha256 differs from ``metadata["payload_sha256"]`` (``ValueError`` naming
+    the file). An artifact without a checksum (written before checksums existed) is accepted with a
+    ``UserWarning`` asking to re-save it."""
+    want = metadata.get(CHECKSUM_KEY)
+    if want is None:
+        warnings.warn(f"{path}: artifact has no payload checksum ({CHECKSUM_KEY}; written before checksums "
+                      f"existed): it is loaded unverified; re-save it to protect it", UserWarning, stacklevel=3)
+        return
+    if want != actual:
+        raise ValueError(f"{path}: payload checksum mismatch: the file is corrupt or was edited "
+                         f"(recorded {CHECKSUM_KEY} {str(want)[:12]}..., payload has {actual[:12]}...)")
+
+
+def read_npz_artifact(path: "str | Path") -> tuple[dict, dict]:
+    """``(arrays, metadata)`` of an ``.npz`` artifact (VI grid or MPC dataset) after verifying its
+    payload checksum; ``ValueError`` naming the path for an unreadable, corrupt or metadata-less file."""
+    path = Path(path)
+    arrays = read_npz(path)
+    if "metadata" not in arrays:
+        raise ValueError(f"{path}: field 'metadata': missing from the artifact")
+    try:
+        metadata = json.loads(str(arrays["metadata"]))
+    except ValueError as exc:
+        raise ValueError(f"{path}: field 'metadata': not valid JSON ({exc})") from exc
+    if not isinstance(metadata, dict):
+        raise ValueError(f"{path}: field 'metadata': expected a JSON object")
+    verify_checksum(path, metadata, npz_sha256(arrays))
+    return arrays, metadata
+
+
+def save_npz(path: "str | Path", arrays: dict, metadata: dict) -> Path:
+    """Write ``arrays`` and the JSON ``metadata`` (plus ``payload_sha256`` of the arrays) to ``path``
+    atomically: a temp file beside it, then ``os.replace``. Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"axis_{d}": ax for d, ax in enumerate(result.axes)}
-    arrays.update(values=np.asarray(result.values, dtype=np.float64), events=np.asarray(result.events, np.int8),
-                  history=np.asarray(result.history, dtype=np.float64),
-                  metadata=np.array(json.dumps(result.metadata, sort_keys=True)))
+    arrays = {k: np.asarray(v) for k, v in arrays.items() if k != "metadata"}
+    metadata = dict(metadata, **{CHECKSUM_KEY: npz_sha256(arrays)})
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays, metadata=np.array(json.dumps(metadata, sort_keys=True)))
         os.chmod(tmp, 0o644)                  # mkstemp makes it 0600; an artifact is meant to be shared
         os.replace(tmp, path)
     except BaseException:
@@ -519,6 +585,15 @@ def save(result: VIResult, path: "str | Path") -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def save(result: VIResult, path: "str | Path") -> Path:
+    """Write ``result`` to ``path`` (``.npz``) atomically, with the ``payload_sha256`` of its arrays in
+    the metadata (:func:`load` verifies it)."""
+    arrays = {f"axis_{d}": ax for d, ax in enumerate(result.axes)}
+    arrays.update(values=np.asarray(result.values, dtype=np.float64), events=np.asarray(result.events, np.int8),
+                  history=np.asarray(result.history, dtype=np.float64))
+    return save_npz(path, arrays, result.metadata)
 
 
 def _check(metadata: dict, task: task_lib.Task, gamma: float | None, source: str) -> None:
@@ -539,18 +614,19 @@ def load(path: "str | Path", task: "str | Path | task_lib.Task", gamma: float | 
     """Load an artifact and check it against ``task`` (its model hash) and ``gamma``.
 
     Raises ``ValueError`` naming the field (``model_hash``, ``gamma``, or a missing array)
-    when the artifact does not match. ``gamma=None`` skips the γ check (for inspection only).
+    when the artifact does not match, and naming the file when it is unreadable (truncated) or its
+    payload checksum does not match (corrupt or edited); an artifact without a checksum loads with a
+    warning (:func:`verify_checksum`). ``gamma=None`` skips the γ check (for inspection only).
     """
     path = Path(path)
     task = task_lib.load(task)
-    with np.load(path, allow_pickle=False) as data:
-        files = set(data.files)
-        for key in ("metadata", "values", "events", "history"):
-            if key not in files:
-                raise ValueError(f"{path}: field '{key}': missing from the artifact")
-        metadata = json.loads(str(data["metadata"]))
-        values, events, history = data["values"], data["events"], data["history"]
-        axes = [data[f"axis_{d}"] for d in range(values.ndim) if f"axis_{d}" in files]
+    data, metadata = read_npz_artifact(path)
+    files = set(data)
+    for key in ("values", "events", "history"):
+        if key not in files:
+            raise ValueError(f"{path}: field '{key}': missing from the artifact")
+    values, events, history = data["values"], data["events"], data["history"]
+    axes = [data[f"axis_{d}"] for d in range(values.ndim) if f"axis_{d}" in files]
     _check(metadata, task, gamma, str(path))
     g = metadata["grid"]
     grid = Grid(tuple(g["low"]), tuple(g["high"]), tuple(g["size"]), tuple(g["periodic"]))
@@ -607,13 +683,11 @@ def greedy_policy(result: VIResult, task: "str | Path | task_lib.Task", action_s
 # --- CLI ----------------------------------------------------------------------------------------
 
 def _default_out(task_name: str) -> Path:
+    """The default output of ``mbb-suite vi``: ``<user data>/vi_<task>.npz`` (``$MBB_DATA`` or ``./data``,
+    :func:`mbb_suite.paths.user_data_dir`), never the shipped ``baselines/``."""
     from mbb_suite import paths
 
-    try:
-        folder = paths.data_dir("baselines")
-    except FileNotFoundError:
-        folder = Path("baselines")
-    return folder / f"vi_{task_name}.npz"
+    return paths.user_data_dir() / f"vi_{task_name}.npz"
 
 
 def _grid_arg(text: str) -> tuple[int, ...]:
@@ -630,14 +704,20 @@ def add_vi_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``vi`` sub-command: ``mbb-suite vi --task car [--grid 101,101,72] [--gamma 0.998] [--out P]``."""
     p = subparsers.add_parser("vi", help="solve the grid value iteration V^M of a task's reduced model",
                               description="Grid value iteration on the reduced model; settings from the task's "
-                                          "[vi] table. Writes an .npz artifact (default baselines/vi_<task>.npz).")
+                                          "[vi] table. Writes an .npz artifact, by default <data>/vi_<task>.npz "
+                                          "where <data> is $MBB_DATA if set, else ./data (the shipped "
+                                          "baselines/ are only written with an explicit --out there, and an "
+                                          "existing file there is only replaced with --force).")
     p.add_argument("--task", required=True, help="task name (car, quadrotor, trap_goal) or path to a task .toml")
     p.add_argument("--grid", type=_grid_arg, default=None, help="grid sizes per state axis, e.g. 101,101,72")
     p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
                    help=f"RL discount per env step (default {DEFAULT_GAMMA}, PPO; TD3 uses 0.99)")
     p.add_argument("--mode", choices=MODES, default=None, help="backup (default: the task's vi.mode)")
     p.add_argument("--max-sweeps", type=int, default=None, help="sweep limit (default: the task's vi.max_sweeps)")
-    p.add_argument("--out", type=Path, default=None, help="output .npz (default baselines/vi_<task>.npz)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output .npz (default <data>/vi_<task>.npz, <data> = $MBB_DATA or ./data)")
+    p.add_argument("--force", action="store_true",
+                   help="allow --out to replace an existing shipped artifact in baselines/")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run_vi)
     return p
@@ -648,13 +728,16 @@ def run_vi(args: argparse.Namespace) -> int:
 
     check_number("--gamma", args.gamma, 0.0, 1.0, low_open=True)
     check_int("--max-sweeps", getattr(args, "max_sweeps", None), 1, optional=True)
+    from mbb_suite import paths
+
     task = task_lib.load(args.task)
+    out = paths.output_path(args.out, f"vi_{task.name}.npz", getattr(args, "force", False))
     settings = read_settings(task, args.grid)
     if getattr(args, "mode", None):
         settings = settings.replace(mode=args.mode)
     result = solve(task, gamma=args.gamma, settings=settings, progress=not getattr(args, "quiet", False),
                    max_sweeps=getattr(args, "max_sweeps", None))
-    out = save(result, args.out if args.out is not None else _default_out(task.name))
+    out = save(result, out)
     m = result.metadata
     print(f"vi {task.name}: grid {'x'.join(map(str, result.grid.size))}, {m['mode']}, gamma {m['gamma']}, "
           f"Δt {m['vi_dt']} s: {m['sweeps']} sweeps in {m['seconds']:.1f} s, residual {m['residual']:.3g} "
