@@ -597,3 +597,153 @@ def test_car_arena_lower_than_the_chassis_raises(tmp_path):
     path.write_text((TASKS / "car.toml").read_text().replace("height = 0.8 ", "height = 0.05 "))
     with pytest.raises(ValueError, match="arena.height = 0.05 m is below the car's chassis"):
         envs.make(str(path))
+
+
+# --- reset edge cases: angle wrapping, declared bounds, no tunnelling, the env checker after a refusal ---
+def _free_pose(task_name):
+    return {"car": [-3.0, 0.0, 0.0], "quad": [3.75, 0.0, 2.0, 0.0, 0.0, 0.0],
+            "trap": [0.0, 0.0, 4.0, 0.0, 0.0, 0.0]}[task_name.split("_")[0][:4]]
+
+
+def test_reset_wraps_the_angle_and_is_at_that_pose(task_name):
+    env = envs.make(task_name)
+    state = np.array(_free_pose(task_name), dtype=float)
+    a = env.task.robot.angle_index
+    state[a] = 100.0
+    wrapped = state.copy()
+    wrapped[a] = 100.0 - 32 * np.pi
+    assert -np.pi < wrapped[a] <= np.pi
+    obs, info = env.reset(options={"state": state})
+    np.testing.assert_allclose(info["state"], wrapped, atol=1e-9)
+    np.testing.assert_allclose(env.get_state(), wrapped, atol=1e-9)
+    np.testing.assert_allclose(obs[: len(state)], wrapped, atol=1e-6)
+    obs_direct, _ = envs.make(task_name).reset(options={"state": wrapped})
+    np.testing.assert_allclose(obs, obs_direct, atol=1e-5)            # same rays: really at that pose
+    state[a] = -np.pi                                                 # the boundary maps to +pi
+    assert env.reset(options={"state": state})[1]["state"][a] == np.pi
+
+
+def test_reset_outside_the_declared_bounds_names_field_and_bound(task_name):
+    env = envs.make(task_name)
+    low, high = env.observation_space.low, env.observation_space.high
+    assert np.isfinite(low).all() and np.isfinite(high).all()
+    names = env.task.robot.state_names
+    if env.task.robot.name == "quadrotor":
+        assert envs.QuadrotorEnv.MAX_SPEED == 10.0 and envs.QuadrotorEnv.MAX_RATE == 20.0
+        np.testing.assert_array_equal(high[[1, 3, 5]], [10, 10, 20])
+        np.testing.assert_array_equal(low[[1, 3, 5]], [-10, -10, -20])
+        cases = [(1, 1000.0, r"options\['state'\] vx = 1000 is outside \[-10, 10\]"),
+                 (3, -10.5, r"vz = -10.5 is outside \[-10, 10\]"), (5, 21.0, r"omega = 21 is outside \[-20, 20\]"),
+                 (2, 12.0, r"z = 12 is outside \[0, 9.75\].*outside the arena")]
+    else:
+        cases = [(0, 5.5, r"options\['state'\] x = 5.5 is outside \[-4.9, 4.9\]"), (1, -7.0, r"y = -7 is outside")]
+    for i, value, message in cases:
+        state = np.array(_free_pose(task_name), dtype=float)
+        state[i] = value
+        with pytest.raises(ValueError, match=message):
+            env.reset(options={"state": state})
+        assert names[i] in message or names[i] == "z"
+    state = np.array(_free_pose(task_name), dtype=float)
+    if env.task.robot.name == "quadrotor":
+        state[[1, 3, 5]] = [10.0, -10.0, 20.0]                        # the bounds themselves are allowed
+    obs, _ = env.reset(options={"state": state})
+    assert env.observation_space.contains(obs)
+
+
+def _approaches(task, gap):
+    """(start state, axis, sign, face) pairs: the robot's centre ``gap`` from a face of a wall or an
+    obstacle, moving at the declared top speed toward it along a coordinate axis."""
+    u_idx, v_idx = task.robot.position_index
+    lo_a, hi_a = task.arena_low, task.arena_high
+    targets = [((lo_a[0], None), 0, -1), ((hi_a[0], None), 0, +1), ((None, lo_a[1]), 1, -1), ((None, hi_a[1]), 1, +1)]
+    out = []
+    mid = 0.5 * (lo_a + hi_a)
+    for (fu, fv), axis, sign in targets:   # walls (quadrotor: ground and ceiling too)
+        p = mid.copy()
+        p[axis] = (fu if axis == 0 else fv) - sign * gap
+        out.append((p, axis, sign, (fu if axis == 0 else fv), None))
+    for b in task.obstacles:               # every side of every obstacle
+        centre = 0.5 * (b.low + b.high)
+        for axis in (0, 1):
+            for sign, face in ((+1, b.low[axis]), (-1, b.high[axis])):
+                p = centre.copy()
+                p[axis] = face - sign * gap
+                out.append((p, axis, sign, face, b))
+    return out
+
+
+def _run_into(env, p, axis, sign, speed):
+    task = env.task
+    state = np.zeros(task.state_dim)
+    u_idx, v_idx = task.robot.position_index
+    state[u_idx], state[v_idx] = p
+    if task.robot.name == "quadrotor":
+        state[[1, 3][axis]] = sign * speed
+        action = np.zeros(2, np.float32)
+    else:
+        state[task.robot.angle_index] = (0.0 if sign > 0 else np.pi) if axis == 0 else sign * np.pi / 2
+        action = np.array([1.0, 0.0], np.float32)                  # full forward speed, no turn
+    try:
+        env.reset(options={"state": state})
+    except ValueError:                                              # in contact / outside: not a test case
+        return None
+    path = [env.get_state()[[u_idx, v_idx]]]
+    for _ in range(40):
+        _, _, terminated, _, info = env.step(action)
+        path.append(info["state"][[u_idx, v_idx]])
+        if terminated:
+            return info["event"], np.array(path)
+    return "none", np.array(path)
+
+
+@pytest.mark.parametrize("gap", [0.5, "radius+0.5"])
+def test_no_tunnelling_at_the_top_speed(task_name, gap):
+    """At the largest speed the bounds allow (quadrotor 10 m/s; car its top speed, 2 m/s) a robot 0.5 m
+    from a wall, the ground, the ceiling or an obstacle face ends in a collision, never beyond it."""
+    env = envs.make(task_name)
+    task = env.task
+    radius = task.params["radius"]
+    gap = radius + 0.5 if gap == "radius+0.5" else gap
+    speed = envs.QuadrotorEnv.MAX_SPEED if task.robot.name == "quadrotor" else float(task.action_high[0])
+    tested = 0
+    for p, axis, sign, face, box in _approaches(task, gap):
+        if task.trap is not None and task.trap.contains(p[None], np.zeros(1))[0]:
+            continue                                                # the trap's reward may override
+        result = _run_into(env, p, axis, sign, speed)
+        if result is None:
+            continue
+        event, path = result
+        tested += 1
+        where = f"{task_name}: from {p.tolist()} along axis {axis} toward {face}"
+        assert event == "collision", f"{where}: ended with {event!r}"
+        # Contact is tested after every physics substep: the centre may end at most one substep's travel
+        # past the face (inside the hazard), never through it.
+        depth = np.max(sign * (path[:, axis] - face))
+        assert depth <= speed * task.physics_timestep + 1e-3, f"{where}: {depth:.3f} m past the face: {path.tolist()}"
+        thickness = (box.high[axis] - box.low[axis]) if box is not None else 0.2   # the walls are 0.2 m boxes
+        assert depth < thickness, where
+    assert tested >= 8, f"{task_name}: only {tested} approaches could start"
+
+
+def test_gym_make_env_resets_and_steps_after_a_refused_first_reset(task_name):
+    """gymnasium's PassiveEnvChecker marks its reset check done before calling the env; the env re-arms
+    it when that first reset raises, so the next reset and steps run normally (checker still on)."""
+    bad = np.array(_free_pose(task_name), dtype=float)
+    bad[0] = 1000.0
+    for first in (bad, BAD_STATES[task_name]["collision"]):
+        env = gym.make(envs.ENV_IDS[task_name])
+        with pytest.raises(ValueError):
+            env.reset(options={"state": first})
+        with pytest.raises(ValueError):                             # twice in a row as well
+            env.reset(options={"state": first})
+        obs, info = env.reset(seed=0)
+        assert env.observation_space.contains(obs)
+        for _ in range(3):
+            obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            if terminated:
+                env.reset()
+        checker = env
+        while not isinstance(checker, gym.wrappers.PassiveEnvChecker):
+            checker = checker.env
+        assert checker.checked_reset and checker.checked_step        # the checker did run, on the good reset
+        env.close()

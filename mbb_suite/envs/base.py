@@ -16,6 +16,7 @@ Every event ends the episode with ``terminated=True`` and pays ``[rewards]`` of 
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -70,6 +71,33 @@ def _region_test(region: task_lib.Region | None) -> Callable[[float, float, floa
     return lambda u, v, angle: inside(u, v) and abs(math.remainder(angle - centre, 2 * math.pi)) <= tol
 
 
+def _rearm_reset_checker(env: "MBBEnv") -> None:
+    """Undo what a failed *first* reset did to gymnasium's ``PassiveEnvChecker`` around ``env``.
+
+    The checker sets ``checked_reset = True`` before it calls the env's first ``reset``; when that
+    reset raises (a refused ``options["state"]``), its ``_previous_data`` stays ``None`` and the first
+    ``step`` after a later, successful reset fails inside the checker with ``TypeError: cannot unpack
+    non-iterable NoneType object`` (gymnasium 1.x). The env therefore looks up the checker that is
+    calling it (a few frames up the stack) and re-arms its reset check, so the next ``reset`` is
+    checked -- and recorded -- as the first one. The checker stays on; nothing else is touched.
+    """
+    try:
+        from gymnasium.wrappers import PassiveEnvChecker
+    except ImportError:   # pragma: no cover - a gymnasium without the checker
+        return
+    frame = sys._getframe(1)
+    for _ in range(8):
+        frame = frame.f_back
+        if frame is None:
+            return
+        caller = frame.f_locals.get("self")
+        if (isinstance(caller, PassiveEnvChecker) and caller.unwrapped is env
+                and getattr(caller, "_previous_data", True) is None and getattr(caller, "checked_reset", False)
+                and not getattr(caller, "checked_step", True)):
+            caller.checked_reset = False
+            return
+
+
 class MBBEnv(gym.Env):
     """Base class: one task file, one composed MuJoCo scene, sparse event rewards (DECISIONS D1-D5),
     the task's collision rule and event resolution (module docstring).
@@ -114,8 +142,14 @@ class MBBEnv(gym.Env):
         self._max_range = float(self.task.max_range)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         n_rays = len(self.task.ray_angles)
-        low = np.concatenate([self._state_low(), np.zeros(n_rays)]).astype(np.float32)
-        high = np.concatenate([self._state_high(), np.full(n_rays, self.task.max_range)]).astype(np.float32)
+        # The declared state bounds (float64): a reset state outside them is refused (_check_state).
+        self._bounds_low = np.asarray(self._state_low(), dtype=np.float64)
+        self._bounds_high = np.asarray(self._state_high(), dtype=np.float64)
+        if not (np.isfinite(self._bounds_low).all() and np.isfinite(self._bounds_high).all()):
+            raise ValueError(f"{type(self).__name__}: the declared state bounds must be finite, got "
+                             f"{self._bounds_low.tolist()}..{self._bounds_high.tolist()}")
+        low = np.concatenate([self._bounds_low, np.zeros(n_rays)]).astype(np.float32)
+        high = np.concatenate([self._bounds_high, np.full(n_rays, self.task.max_range)]).astype(np.float32)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
 
         self._u_index, self._v_index = self.task.robot.position_index
@@ -160,13 +194,22 @@ class MBBEnv(gym.Env):
 
     # --- gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode: uniform over the task's start box, or exactly ``options["state"]`` with its
+        angle wrapped into (-pi, pi] (:meth:`_check_state`: ``ValueError`` for a state of the wrong shape,
+        not finite, outside the declared state bounds or in contact; the env is then not started and
+        a later ``reset`` works as usual, also under ``gym.make``'s env checker)."""
         super().reset(seed=seed)
         options = options or {}
-        if "state" in options:
-            state = self._check_state(options["state"])
-        else:
-            state = self.np_random.uniform(self.task.start_low, self.task.start_high)
-        self._place(state)
+        try:
+            if "state" in options:
+                state = self._check_state(options["state"])
+            else:
+                state = self.np_random.uniform(self.task.start_low, self.task.start_high)
+            self._place(state)
+        except ValueError:
+            self._started = False
+            _rearm_reset_checker(self)
+            raise
         self._steps = 0
         self._started = True
         return self._observation(state), self._info(state, "none")
@@ -302,15 +345,27 @@ class MBBEnv(gym.Env):
         return {"state": state, "event": event, "is_success": event == "goal"}
 
     def _check_state(self, state) -> np.ndarray:
-        s = np.asarray(state, dtype=np.float64)
+        """``options["state"]`` as a fresh float64 array with its angle wrapped into (-pi, pi]; raises
+        ``ValueError`` for a wrong shape, a non-finite entry or an entry outside the declared state
+        bounds (the low-dimensional part of the observation space), naming the field and the bound."""
+        s = np.array(state, dtype=np.float64)
         dim = self.task.state_dim
-        names = ", ".join(self.task.robot.state_names)
+        names = self.task.robot.state_names
         if s.shape != (dim,):
-            raise ValueError(f"options['state'] must have shape ({dim},) = [{names}], got {s.shape}")
+            raise ValueError(f"options['state'] must have shape ({dim},) = [{', '.join(names)}], got {s.shape}")
         if not np.isfinite(s).all():
             raise ValueError(f"options['state'] must be finite, got {s.tolist()}")
-        position = s[list(self.task.robot.position_index)]
-        if self.task.outside_arena(position):
+        a = self._angle_index
+        angle = math.remainder(float(s[a]), 2 * math.pi)          # in [-pi, pi]
+        s[a] = math.pi if angle == -math.pi else angle
+        position = set(self.task.robot.position_index)
+        for i, (name, value, lo, hi) in enumerate(zip(names, s.tolist(), self._bounds_low.tolist(),
+                                                      self._bounds_high.tolist())):
+            if not lo <= value <= hi:
+                where = (f": the state lies outside the arena {self.task.arena_low.tolist()}.."
+                         f"{self.task.arena_high.tolist()}" if i in position else "")
+                raise ValueError(f"options['state'] {name} = {value:g} is outside [{lo:g}, {hi:g}]{where}")
+        if self.task.outside_arena(s[list(self.task.robot.position_index)]):
             raise ValueError(f"options['state'] {s.tolist()} lies outside the arena "
                              f"{self.task.arena_low.tolist()}..{self.task.arena_high.tolist()}")
         return s

@@ -66,7 +66,11 @@ class CarEnv(MBBEnv):
     ## Starting state
     Uniform over ``[start.low, start.high]`` of ``[x, y, theta]`` (x in [-0.72, 0.28],
     y in [-3.77, -2.77], theta in [0, pi]), at rest; or exactly ``options["state"]`` in
-    ``reset(options={"state": [x, y, theta]})`` (``ValueError`` outside the arena or in contact).
+    ``reset(options={"state": [x, y, theta]})`` with theta wrapped into (-pi, pi] (theta = 100 places
+    the car at heading 100 - 32 pi); ``ValueError`` naming the field and bound for x or y outside the
+    arena (the observation space's bounds, e.g. ``options['state'] x = 5.5 is outside [-4.9, 4.9]``)
+    or a pose in contact. At its top speed (2 m/s) a car moves 2 cm per physics step, less than the
+    chassis radius: it cannot tunnel through a wall or cube.
 
     ## Arguments
     ``gym.make("MBB/Car-v1" | "MBB/Car-v0", task=name | path, render_mode=None | "rgb_array",

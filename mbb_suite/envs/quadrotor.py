@@ -40,16 +40,20 @@ class QuadrotorEnv(MBBEnv):
     | 1 | thrust F2 of the motor at body +x | [7, 10] | [6.4, 9] | [5, 11] | N |
 
     ## Observation space
-    ``Box(float32, (14,))``.
+    ``Box(float32, (14,))``; its bounds are the arena for x and z, (-pi, pi] for phi, the declared
+    velocity bounds ``MAX_SPEED`` = 10 m/s for vx, vz and ``MAX_RATE`` = 20 rad/s for omega (class
+    constants: no task of the suite comes near them -- the thrust, the tilt limit 1.4 rad and the hall
+    keep the speeds to a few m/s and the rate to under 10 rad/s -- they bound the reset states), and
+    [0, 30] m for the rays.
 
     | Num | Observation | Unit |
     |-----|-------------|------|
     | 0 | x | m |
-    | 1 | vx | m/s |
+    | 1 | vx, declared in [-10, 10] | m/s |
     | 2 | z | m |
-    | 3 | vz | m/s |
+    | 3 | vz, declared in [-10, 10] | m/s |
     | 4 | pitch phi (body +z tilted toward +x is positive), wrapped to (-pi, pi] | rad |
-    | 5 | pitch rate omega | rad/s |
+    | 5 | pitch rate omega, declared in [-20, 20] | rad/s |
     | 6-13 | ranges d1..d8 of 8 rays in the body x-z plane at -65.69 .. 65.56 deg about body +z, capped at 30 | m |
 
     ## Events and rewards
@@ -84,8 +88,13 @@ class QuadrotorEnv(MBBEnv):
     ## Starting state
     Uniform over the task's ``[start.low, start.high]`` (Quadrotor x in [3.25, 4.25], z in [1.5, 2.5];
     Trap-Goal x in [-0.5, 0.5], z in [3.5, 4.5]; |phi| <= 0.1, at rest), or exactly ``options["state"]``
-    (``ValueError`` outside the arena or in MuJoCo contact; a state within the v1 collision margins is
-    placed, and its first step ends in a collision).
+    with phi wrapped into (-pi, pi] (``ValueError`` naming the field and the bound for an entry outside
+    the declared state bounds above, e.g. ``options['state'] vx = 1000 is outside [-10, 10]``, or in
+    MuJoCo contact; a state within the v1 collision margins is placed, and its first step ends in a
+    collision). Even at the declared bounds a step cannot tunnel through a wall or an obstacle: contact
+    is tested after every physics substep, so the robot ends at most one substep's travel (5 cm at
+    10 m/s with 5 ms physics steps) inside a hazard, and the thinnest hazard (the 0.2 m walls, the
+    0.5 m obstacles) is much thicker.
 
     ## Arguments
     ``gym.make("MBB/Quadrotor-v1" | "MBB/TrapGoal-v1" | "MBB/Quadrotor-v0" | "MBB/TrapGoal-v0",
@@ -100,12 +109,16 @@ class QuadrotorEnv(MBBEnv):
 
     robot_name = "quadrotor"
     default_task = "quadrotor"
+    MAX_SPEED = 10.0   # m/s: declared bound of |vx| and |vz| (observation space, reset states)
+    MAX_RATE = 20.0    # rad/s: declared bound of |omega|
 
     def _state_low(self):
-        return np.array([self.task.arena_low[0], -np.inf, self.task.arena_low[1], -np.inf, -np.pi, -np.inf])
+        return np.array([self.task.arena_low[0], -self.MAX_SPEED, self.task.arena_low[1], -self.MAX_SPEED,
+                         -np.pi, -self.MAX_RATE])
 
     def _state_high(self):
-        return np.array([self.task.arena_high[0], np.inf, self.task.arena_high[1], np.inf, np.pi, np.inf])
+        return np.array([self.task.arena_high[0], self.MAX_SPEED, self.task.arena_high[1], self.MAX_SPEED,
+                         np.pi, self.MAX_RATE])
 
     def __init__(self, task=None, render_mode=None, width=480, height=480):
         super().__init__(task, render_mode, width, height)
