@@ -42,9 +42,9 @@ class QuadrotorEnv(MBBEnv):
     ## Observation space
     ``Box(float32, (14,))``; its bounds are the arena for x and z, (-pi, pi] for phi, the declared
     velocity bounds ``MAX_SPEED`` = 10 m/s for vx, vz and ``MAX_RATE`` = 20 rad/s for omega (class
-    constants: no task of the suite comes near them -- the thrust, the tilt limit 1.4 rad and the hall
-    keep the speeds to a few m/s and the rate to under 10 rad/s -- they bound the reset states), and
-    [0, 30] m for the rays.
+    constants; they bound the reset states. In flight, 10 m/s needs seconds of full thrust tilted near
+    the 1.4 rad limit across most of the hall, and the tilt limit keeps |omega| far below 20 rad/s;
+    the observations of an episode are not clipped to them), and [0, 30] m for the rays.
 
     | Num | Observation | Unit |
     |-----|-------------|------|
