@@ -42,8 +42,8 @@ class QuadrotorEnv(MBBEnv):
     ## Observation space
     ``Box(float32, (14,))``; its bounds are the arena for x and z, (-pi, pi] for phi, the declared
     velocity bounds ``MAX_SPEED`` = 10 m/s for vx, vz and ``MAX_RATE`` = 20 rad/s for omega (class
-    constants; they bound the reset states. In flight, 10 m/s needs seconds of full thrust tilted near
-    the 1.4 rad limit across most of the hall, and the tilt limit keeps |omega| far below 20 rad/s;
+    constants; they bound the reset states. In flight, 10 m/s needs most of a second of full thrust tilted near
+    the 1.4 rad limit over 3-4 m of the hall, and the tilt limit keeps |omega| far below 20 rad/s;
     the observations of an episode are not clipped to them), and [0, 30] m for the rays.
 
     | Num | Observation | Unit |
