@@ -36,12 +36,16 @@ def random_policy(env: MBBEnv, seed: int) -> Policy:
 def vi_greedy_policy(env: MBBEnv, seed: int) -> Policy:
     from mbb_suite import vi
 
-    path = data_dir("baselines") / f"vi_{env.task.name}.npz"
-    if path.exists():
-        result = vi.load(path, env.task, vi.DEFAULT_GAMMA)
-    else:
+    from mbb_suite.paths import find_input, user_data_dir
+
+    # The task's VI grid: the user's (data folder) or the shipped one; else solved now and cached in the
+    # user data folder (never in baselines/). A cached grid of another model hash is solved again.
+    name = f"vi_{env.task.name}.npz"
+    try:
+        return vi.greedy_policy(vi.load(find_input(name), env.task, vi.DEFAULT_GAMMA), env.task)
+    except (FileNotFoundError, ValueError):
         result = vi.solve(env.task, progress=False)
-        vi.save(result, path)
+        vi.save(result, user_data_dir() / name)
     return vi.greedy_policy(result, env.task)
 
 

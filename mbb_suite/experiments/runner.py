@@ -144,11 +144,15 @@ def _policy_kwargs(text: str) -> dict:
 
 
 def default_vm_path(task: task_lib.Task, variant: str, gamma: float = 0.998) -> Path:
-    """The shipped MLP V^M ``baselines/vm_<vi|mpc>_*.pt`` built for this task's value hash and ``gamma``
+    """The MLP V^M ``vm_<vi|mpc>_*.pt`` built for this task's value hash and ``gamma``, in the user data
+    folder (``mbb-suite fit``'s default output) first, then the shipped ``baselines/``
     (so a variant that changes only the full system, e.g. ``car_v0`` or ``--set robot.mass=1.3``, uses
     the same artifact); ``baselines/vm_<source>_<task>[_gamma<g>].pt`` (which may not exist) otherwise."""
+    from mbb_suite.paths import user_data_dir
+
     source = variant.split("-")[0]
-    for path in sorted(data_dir("baselines").glob(f"vm_{source}_*.pt")):
+    user = sorted(user_data_dir().glob(f"vm_{source}_*.pt")) if user_data_dir().is_dir() else []
+    for path in user + sorted(data_dir("baselines").glob(f"vm_{source}_*.pt")):   # the user's fits first
         meta = value.read_metadata(path)
         if meta.get("value_hash") == task.value_hash and math.isclose(float(meta.get("gamma", -1)), gamma):
             return path
