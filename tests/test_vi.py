@@ -268,3 +268,12 @@ def test_greedy_policy_on_vm_reaches_the_goal_in_mujoco(car, car_vi):
         events.append(info["event"])
     env.close()
     assert events.count("goal") >= 16, events
+
+
+def test_progress_in_a_log_is_one_line_per_sweep(capsys):
+    """Not a terminal (pytest's capture): no carriage-return stream, one plain line per sweep."""
+    result = vi.solve("car", grid_size=(11, 11, 8), max_sweeps=5)
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = [line for line in err.splitlines() if line.startswith("vi car")]
+    assert len(lines) == result.metadata["sweeps"] and lines[-1].split(": ")[1].startswith(f"{len(lines)}/5 sweeps")

@@ -414,9 +414,9 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
 
-    from tqdm import tqdm
+    from mbb_suite._io import progress_bar
 
-    bar = tqdm(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", disable=not progress, smoothing=0.1)
+    bar = progress_bar(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", enabled=progress, smoothing=0.1)
     try:
         with stop_on_signals():
             if workers == 1 or len(pending) <= 1:

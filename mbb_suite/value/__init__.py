@@ -38,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import atomic_path
+from mbb_suite._io import atomic_path, interactive
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
 __all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "read_metadata", "save_mlp", "check_metadata", "mlp_sha256",
@@ -236,7 +236,7 @@ def render_observations(task, states: np.ndarray, progress: bool = True) -> tupl
 
     env = envs.make(task)
     obs, kept = [], []
-    for i, s in enumerate(tqdm(states, desc="render rays", disable=not progress, leave=False)):
+    for i, s in enumerate(tqdm(states, desc="render rays", disable=not progress or not interactive(), leave=False)):
         try:
             o, _ = env.reset(options={"state": s})
         except ValueError:

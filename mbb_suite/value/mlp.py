@@ -9,6 +9,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from mbb_suite._io import interactive
+
 
 class MLPValue(nn.Module):
     """V^M(obs) = MLP((clip((obs - mean) / std, -5, 5))), 64-64 tanh, linear output in reward units.
@@ -73,7 +75,7 @@ def fit_mlp(obs: np.ndarray, labels: np.ndarray, *, holdout: float = 0.2, epochs
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=epochs)
     generator = torch.Generator().manual_seed(seed)
-    bar = tqdm(range(epochs), desc="fit V^M", disable=not progress, leave=False)
+    bar = tqdm(range(epochs), desc="fit V^M", disable=not progress or not interactive(), leave=False)
     for _ in bar:
         perm = torch.randperm(len(x_train), generator=generator)
         for start in range(0, len(perm), batch_size):

@@ -56,6 +56,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from mbb_suite import models
+from mbb_suite._io import interactive, progress_bar
 from mbb_suite import task as task_lib
 from mbb_suite.task import _Reader
 
@@ -336,7 +337,8 @@ def _build_tables(task, settings: VISettings, gamma: float, free_states: np.ndar
     coords = np.empty((n, na, dim), dtype=np.float32)
     terminal = np.empty((n, na), dtype=np.float32)
     block = max(1, min(settings.block_size, 250_000 // max(na, 1)))   # keeps the temporaries in cache
-    for lo in tqdm(range(0, n, block), desc=f"vi {task.name}: transitions", disable=not progress, leave=False):
+    for lo in tqdm(range(0, n, block), desc=f"vi {task.name}: transitions", disable=not progress or not interactive(),
+                   leave=False):
         hi = min(lo + block, n)
         c, t = _transitions(task, model, settings.grid, free_states[lo:hi], actions, settings.dt,
                             settings.substeps, settings.integrator, settings.margin, gamma)
@@ -436,13 +438,14 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
     blocks = _sweep_blocks(free.size, settings.block_size)
     history, residual, converged = [], math.inf, False
 
-    bar = tqdm(range(limit), desc=f"vi {task.name} ({settings.mode}, grid {'x'.join(map(str, grid.size))})",
-               disable=not progress)
+    bar = progress_bar(range(limit), desc=f"vi {task.name} ({settings.mode}, grid {'x'.join(map(str, grid.size))})",
+                       unit="sweeps", enabled=progress)
     for sweep in bar:
         t0 = time.perf_counter()
         max_delta, total_delta = 0.0, 0.0
         order = blocks if sweep % 2 == 0 else blocks[::-1]
-        inner = tqdm(order, desc=f"sweep {sweep + 1}", leave=False, disable=not progress or len(order) < 8)
+        inner = tqdm(order, desc=f"sweep {sweep + 1}", leave=False,
+                     disable=not progress or len(order) < 8 or not interactive())
         for lo, hi in inner:
             idx = free[lo:hi]
             new = _kernels.backup(values, shape, strides, periodic, coords[lo:hi], terminal[lo:hi],
