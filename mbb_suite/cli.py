@@ -200,8 +200,8 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timesteps", type=int, default=30720, help="steps per arm (default 30 iterations)")
     p.add_argument("--lam", type=float, default=0.95, help="GAE lambda of both arms")
-    p.add_argument("--task", default="car", choices=["car", "quadrotor", "trap_goal"],
-                   help="task of the training comparison (trap_goal shows VI-fixed learning faster in ~1 min)")
+    p.add_argument("--task", default="car", choices=["car", "quadrotor", "trap_goal", "car_v0", "quadrotor_v0", "trap_goal_v0"],
+                   help="task of the training comparison (trap_goal_v0 shows VI-fixed learning faster in ~1 min)")
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite.experiments import preflight   # light: numpy only
