@@ -15,9 +15,11 @@ import json
 import math
 import sys
 import time
-from numbers import Integral, Real
+from numbers import Real
 
 import numpy as np
+
+from mbb_suite._io import check_int
 
 __all__ = ["OUTCOMES", "preflight", "wilson_interval", "format_report", "add_preflight_parser"]
 
@@ -38,22 +40,6 @@ def wilson_interval(count: int, n: int, z: float = _Z95) -> tuple[float, float]:
     half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denom
     # Exact ends at count 0 and n (the formula gives them up to rounding).
     return (0.0 if count == 0 else max(0.0, centre - half), 1.0 if count == n else min(1.0, centre + half))
-
-
-def _check_episodes(episodes) -> int:
-    if isinstance(episodes, bool) or not isinstance(episodes, Integral):
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes!r}")
-    return int(episodes)
-
-
-def _check_seed(seed) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, Integral):
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed!r}")
-    return int(seed)
 
 
 def _check_shift(shift) -> np.ndarray:
@@ -106,7 +92,7 @@ def preflight(task, episodes: int = 1000, shift=None, seed: int = 0, progress: b
     from mbb_suite import envs
     from mbb_suite import task as task_lib
 
-    episodes, seed, shift_arr = _check_episodes(episodes), _check_seed(seed), _check_shift(shift)
+    episodes, seed, shift_arr = check_int("episodes", episodes, 1), check_int("seed", seed, 0), _check_shift(shift)
     t = task_lib.load(task)
     env = envs.make(t)
     low, high = np.asarray(t.action_low, dtype=float), np.asarray(t.action_high, dtype=float)
