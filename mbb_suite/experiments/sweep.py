@@ -55,6 +55,7 @@ class Sweep:
     replay_every: int = 0
     replay_episodes: int = 2
     gradient_probe: bool = False
+    ghost_critic: bool = True
 
     def cells(self, out: str | None = None) -> list[RunConfig]:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
@@ -75,6 +76,7 @@ class Sweep:
                                                    replay_every=self.replay_every,
                                                    replay_episodes=self.replay_episodes,
                                                    gradient_probe=self.gradient_probe,
+                                                   ghost_critic=self.ghost_critic,
                                                    overrides=dict(self.overrides.get(algo, {}))))
         return cells
 
@@ -158,13 +160,16 @@ def load_sweep(path: "str | Path") -> Sweep:
     probe = r._raw("gradient_probe", False)
     if not isinstance(probe, bool):
         raise r.error("gradient_probe", f"expected true or false, got {probe!r}")
+    ghost = r._raw("ghost_critic", True)
+    if not isinstance(ghost, bool):
+        raise r.error("ghost_critic", f"expected true or false, got {ghost!r}")
     overrides = r._raw("overrides", {})
     if not isinstance(overrides, dict) or not all(k in ("ppo", "td3") and isinstance(v, dict)
                                                   for k, v in overrides.items()):
         raise r.error("overrides", "expected tables [overrides.ppo] / [overrides.td3] of hyper-parameters")
     r.done()
     sweep = Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
-                  eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe)
+                  eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe, ghost)
     try:
         sweep.cells()   # every cell's settings, checked by RunConfig
     except UserError as exc:
