@@ -57,6 +57,7 @@ from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, 
                            check_number, quiet_mujoco_log, stop_on_signals, stop_reason, write_text)
 from mbb_suite.paths import data_dir
 from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures, initial_log_std
+from mbb_suite.rl import protocol as protocol_lib
 
 PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap_rate", "collision_rate",
                    "vm_updated", "eval_return", "eval_success", "wall_time"]
@@ -81,6 +82,8 @@ class RunConfig:
     replay_episodes: int = 2
     gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
     ghost_critic: bool = True            # PPO MBB variants: also fit a ghost V^pi (replays, fig5/fig6)
+    protocol: str = "fair"               # training machinery (mbb_suite.rl.protocol): "fair" or "paper"
+    protocol_options: dict = field(default_factory=dict)   # single options flipped on top of the protocol
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
 
     def __post_init__(self) -> None:
@@ -104,13 +107,14 @@ class RunConfig:
         check_int("replay_episodes", self.replay_episodes, 1)
         for k in self.snapshot_iterations:
             check_int("snapshot_iterations", k, 0)
+        protocol_lib.check(self.protocol, self.protocol_options)
         if not isinstance(self.overrides, dict):
             raise UserError(f"overrides must be a dict of hyper-parameters, got {self.overrides!r}")
 
     @property
     def cell(self) -> str:
         lam = f"lam{self.lam:g}" if self.algo == "ppo" else "lam-"
-        return f"{self.algo}-{self.variant}-{lam}"
+        return f"{self.algo}-{self.variant}-{lam}{protocol_lib.suffix(self.protocol, self.protocol_options)}"
 
     @property
     def label(self) -> str:
@@ -621,13 +625,36 @@ def add_train_parser(subparsers) -> None:
     p.add_argument("--vm", help="V^M artifact (default: baselines/vm_<vi|mpc>_<task>.pt)")
     p.add_argument("--eval-every", type=int, default=10240)
     p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--protocol", default="fair", help="training machinery: fair (equal for every arm, default) | "
+                   "paper (the reference code's; docs/design.md)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="flip one protocol option (repeatable), e.g. --option kl_stop=0.5 --option forced_reset=true")
     p.set_defaults(func=_run_train)
+
+
+def parse_options(texts) -> dict:
+    """``["kl_stop=0.5", "forced_reset=true"]`` -> ``{"kl_stop": 0.5, "forced_reset": True}`` (TOML values;
+    a bare word is a string)."""
+    import tomllib
+
+    options = {}
+    for text in texts:
+        key, sep, raw = text.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--option {text!r}: expected KEY=VALUE, e.g. kl_stop=0.5")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        options[key.strip()] = value
+    return options
 
 
 def _run_train(args) -> int:
     cfg = RunConfig(task=args.task, task_set=tuple(args.set), algo=args.algo, variant=args.variant, lam=args.lam, seed=args.seed,
                     timesteps=args.timesteps, out=args.out, vm=args.vm, eval_every=args.eval_every,
-                    eval_episodes=args.eval_episodes)
+                    eval_episodes=args.eval_episodes, protocol=args.protocol,
+                    protocol_options=parse_options(args.option))
     run_dir = train(cfg)
     print(f"wrote {run_dir}  (model.zip, progress.csv, config.json)")
     return 0

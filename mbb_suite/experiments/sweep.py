@@ -56,6 +56,8 @@ class Sweep:
     replay_episodes: int = 2
     gradient_probe: bool = False
     ghost_critic: bool = True
+    protocol: str = "fair"
+    protocol_options: dict = field(default_factory=dict)
 
     def cells(self, out: str | None = None) -> list[RunConfig]:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
@@ -77,6 +79,8 @@ class Sweep:
                                                    replay_episodes=self.replay_episodes,
                                                    gradient_probe=self.gradient_probe,
                                                    ghost_critic=self.ghost_critic,
+                                                   protocol=self.protocol,
+                                                   protocol_options=dict(self.protocol_options),
                                                    overrides=dict(self.overrides.get(algo, {}))))
         return cells
 
@@ -163,13 +167,16 @@ def load_sweep(path: "str | Path") -> Sweep:
     ghost = r._raw("ghost_critic", True)
     if not isinstance(ghost, bool):
         raise r.error("ghost_critic", f"expected true or false, got {ghost!r}")
+    protocol = r.string("protocol", "fair")
+    protocol_options = r._raw("protocol_options", {})
     overrides = r._raw("overrides", {})
     if not isinstance(overrides, dict) or not all(k in ("ppo", "td3") and isinstance(v, dict)
                                                   for k, v in overrides.items()):
         raise r.error("overrides", "expected tables [overrides.ppo] / [overrides.td3] of hyper-parameters")
     r.done()
     sweep = Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
-                  eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe, ghost)
+                  eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe, ghost,
+                  protocol, protocol_options)
     try:
         sweep.cells()   # every cell's settings, checked by RunConfig
     except UserError as exc:

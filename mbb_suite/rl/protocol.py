@@ -1,0 +1,113 @@
+"""Training protocols: the reference code's training machinery as options (DECISIONS D9).
+
+The paper's runs differed from a textbook PPO/TD3 comparison in settings the paper does not describe,
+some of which treat the arms differently. Each is an option here, recorded (resolved) in every run's
+``config.json``; two named protocols combine them:
+
+==================  =========================  ==============================================================
+option              ``fair`` (default)         ``paper`` (the reference code)
+==================  =========================  ==============================================================
+``normalisation``   ``task``: one fixed task   ``per-arm``: the baseline's policy and critic see a running
+                    scaling for every arm      mean/std (eps 1e-2, std >= 0.1, updated with each batch before
+                                               the update, clipped to +-5); an MBB arm with a network V^M feeds
+                                               its policy that network's fixed input standardisation (clipped
+                                               to +-5); an MBB arm with a grid V^M the running one
+``kl_stop``         ``none``                   ``auto``: inside each epoch, skip the remaining minibatches once
+                                               a minibatch's mean KL(old || new) >= 0.5 (car), 0.015
+                                               (quadrotor), 0.05 (Trap-Goal)
+``forced_reset``    ``false``                  ``true``: the env is reset at every rollout cut (1024 steps; the
+                                               cut episode is bootstrapped with V(s_cut)), its step counter
+                                               carried over into the new episode
+``vf_coef``         0.5 (SB3)                  1.0
+``vm_source``       ``suite``: our V^M (D6)    ``reference``: the car's V^M is the network the paper's runs
+                                               loaded (``baselines/vm_vi_car_reference.pt``, 0.93 per 0.6 s
+                                               backup); tasks without a recovered reference V^M keep ours
+``policy_loss``     ``clip`` (PPO)             ``clip``; ``pg`` is the reference's A2C (no ratio, no clipping:
+                                               loss = -mean(A log pi(a|s))), for its Trap-Goal tuning
+``td3_lr``          1e-3 (Table II)            3e-4 (the code)
+``td3_timeout``     ``terminal`` (D5)          ``truncation``: the step limit bootstraps r + gamma V(s'), the
+                                               timeout reward still paid
+==================  =========================  ==============================================================
+
+``resolve(protocol, options, task)`` returns the full option dict for a task (``auto`` and
+``reference`` resolved), raising :class:`~mbb_suite._io.UserError` naming a bad option or value.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+from mbb_suite._io import UserError
+
+FAIR = {"normalisation": "task", "kl_stop": "none", "forced_reset": False, "vf_coef": 0.5, "vm_source": "suite",
+        "policy_loss": "clip", "td3_lr": 1e-3, "td3_timeout": "terminal"}
+PAPER = {"normalisation": "per-arm", "kl_stop": "auto", "forced_reset": True, "vf_coef": 1.0,
+         "vm_source": "reference", "policy_loss": "clip", "td3_lr": 3e-4, "td3_timeout": "truncation"}
+PROTOCOLS = {"fair": FAIR, "paper": PAPER}
+CHOICES = {"normalisation": ("task", "per-arm"), "vm_source": ("suite", "reference"),
+           "policy_loss": ("clip", "pg"), "td3_timeout": ("terminal", "truncation")}
+KL_STOP = {"car": 0.5, "quadrotor": 0.015, "trap_goal": 0.05}   # the reference's thresholds per task family
+REFERENCE_VM = {"car": "vm_vi_car_reference.pt"}   # the recovered reference V^M artifacts, by task family
+
+
+def check(protocol: str, options: dict) -> None:
+    """Refuse an unknown protocol, option or value (``UserError`` naming it)."""
+    if protocol not in PROTOCOLS:
+        raise UserError(f"--protocol: unknown protocol {protocol!r}, expected one of {sorted(PROTOCOLS)}")
+    if not isinstance(options, dict):
+        raise UserError(f"protocol options must be a table of option = value, got {options!r}")
+    for key, value in options.items():
+        if key not in FAIR:
+            raise UserError(f"protocol option {key!r} is unknown, expected one of {sorted(FAIR)}")
+        if key in CHOICES:
+            if value not in CHOICES[key]:
+                raise UserError(f"protocol option {key}: expected one of {list(CHOICES[key])}, got {value!r}")
+        elif key == "forced_reset":
+            if not isinstance(value, bool):
+                raise UserError(f"protocol option forced_reset: expected true or false, got {value!r}")
+        elif key == "kl_stop":
+            if value not in ("none", "auto") and not _positive(value):
+                raise UserError(f"protocol option kl_stop: expected 'none', 'auto' or a KL > 0, got {value!r}")
+        elif not _positive(value):
+            raise UserError(f"protocol option {key}: expected a number > 0, got {value!r}")
+
+
+def _positive(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+def family(task) -> str:
+    """``car``, ``quadrotor`` or ``trap_goal`` (a quadrotor task with a trap region)."""
+    if task.robot.name == "car":
+        return "car"
+    return "trap_goal" if getattr(task, "trap", None) is not None else "quadrotor"
+
+
+def resolve(protocol: str, options: dict, task) -> dict:
+    """The protocol's options with ``options`` applied, ``auto``/``reference`` resolved for ``task``:
+    ``kl_stop`` becomes a number or None, ``vm_source`` ``reference`` only where one was recovered."""
+    check(protocol, options)
+    resolved = {**PROTOCOLS[protocol], **options}
+    kin = family(task)
+    if resolved["kl_stop"] == "auto":
+        resolved["kl_stop"] = KL_STOP[kin]
+    elif resolved["kl_stop"] == "none":
+        resolved["kl_stop"] = None
+    else:
+        resolved["kl_stop"] = float(resolved["kl_stop"])
+    if resolved["vm_source"] == "reference" and kin not in REFERENCE_VM:
+        resolved["vm_source"] = "suite"   # no reference V^M was recovered for this task
+    for key in ("vf_coef", "td3_lr"):
+        resolved[key] = float(resolved[key])
+    return resolved
+
+
+def suffix(protocol: str, options: dict) -> str:
+    """The cell-name suffix: '' for ``fair``, ``-paper``, plus ``-o<hash6>`` when options are given."""
+    check(protocol, options)
+    if not options:
+        return "" if protocol == "fair" else f"-{protocol}"
+    digest = hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:6]
+    return f"-{protocol}-o{digest}"
