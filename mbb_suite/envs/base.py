@@ -197,7 +197,9 @@ class MBBEnv(gym.Env):
         """Start an episode: uniform over the task's start box, or exactly ``options["state"]`` with its
         angle wrapped into (-pi, pi] (:meth:`_check_state`: ``ValueError`` for a state of the wrong shape,
         not finite, outside the declared state bounds or in contact; the env is then not started and
-        a later ``reset`` works as usual, also under ``gym.make``'s env checker)."""
+        a later ``reset`` works as usual, also under ``gym.make``'s env checker).
+        ``options["keep_step_count"]``: the new episode keeps the step count of the one it replaces
+        (the reference code's forced reset at a rollout cut; ``mbb_suite.rl.protocol``)."""
         super().reset(seed=seed)
         options = options or {}
         try:
@@ -210,7 +212,8 @@ class MBBEnv(gym.Env):
             self._started = False
             _rearm_reset_checker(self)
             raise
-        self._steps = 0
+        if not options.get("keep_step_count"):
+            self._steps = 0
         self._started = True
         return self._observation(state), self._info(state, "none")
 

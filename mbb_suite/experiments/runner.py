@@ -57,6 +57,7 @@ from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, 
                            check_number, quiet_mujoco_log, stop_on_signals, stop_reason, write_text)
 from mbb_suite.paths import data_dir
 from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures, initial_log_std
+from mbb_suite.rl.common import RunningNormFeatures, StandardisedFeatures, TimeoutAsTruncation
 from mbb_suite.rl import protocol as protocol_lib
 
 PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap_rate", "collision_rate",
@@ -184,8 +185,13 @@ def _env_id(task: task_lib.Task) -> str:
     return envs.ENV_IDS.get(task.name, ids[task.robot.name])
 
 
-def _make_env(task: task_lib.Task, seed: int) -> gym.Env:
-    env = Monitor(envs.make(task), info_keywords=("event",))
+def _make_env(task: task_lib.Task, seed: int, timeout: str = "terminal") -> gym.Env:
+    """The training env, monitored; ``timeout="truncation"`` ends the step limit as a truncation (TD3 then
+    bootstraps it; the protocol option ``td3_timeout``)."""
+    env = envs.make(task)
+    if timeout == "truncation":
+        env = TimeoutAsTruncation(env)
+    env = Monitor(env, info_keywords=("event",))
     env.reset(seed=seed)
     env.action_space.seed(seed)
     return env
@@ -480,18 +486,69 @@ def check_resume(run_dir: Path, task: task_lib.Task, vm_path: "str | None") -> N
                             f"it, use another --out, or delete {run_dir} to restart the cell")
 
 
+def protocol_options(cfg: RunConfig, task: task_lib.Task) -> dict:
+    """The cell's resolved protocol options (:func:`mbb_suite.rl.protocol.resolve`)."""
+    return protocol_lib.resolve(cfg.protocol, cfg.protocol_options, task)
+
+
+def cell_vm_path(cfg: RunConfig, task: task_lib.Task, gamma: float) -> "str | None":
+    """The V^M artifact of a cell: ``--vm``, else the reference V^M when the protocol asks for it (and
+    one was recovered for the task), else the suite's (:func:`default_vm_path`); None for a baseline."""
+    if cfg.variant == "baseline":
+        return None
+    if cfg.vm:
+        return cfg.vm
+    if protocol_options(cfg, task)["vm_source"] == "reference":
+        source = cfg.variant.split("-")[0]
+        path = data_dir("baselines") / f"vm_{source}_{protocol_lib.family(task)}_reference.pt"
+        if not path.exists():
+            raise UserError(f"protocol option vm_source='reference': no reference {source.upper()} V^M for "
+                            f"{task.name} ({path} is missing); use vm_source='suite' or --vm")
+        return str(path)
+    return str(default_vm_path(task, cfg.variant, gamma))
+
+
+def _load_vm(cfg: RunConfig, task: task_lib.Task, path: str, gamma: float):
+    """Load a cell's V^M; an artifact discounted per backup instead of by gamma (D6 overridden, the
+    reference's) only where the cell asked for it (the protocol's reference V^M, or ``--vm``)."""
+    allowed = bool(cfg.vm) or protocol_options(cfg, task)["vm_source"] == "reference"
+    if value.read_metadata(path).get("discount_override") and allowed:
+        return value.load(path, task=task, gamma=gamma, discount_override=True)
+    return value.load(path, task=task, gamma=gamma)
+
+
+def _features(options: dict, task: task_lib.Task, vm) -> tuple[type, dict]:
+    """The policy input of an arm: the fixed task scaling (``normalisation="task"``), else (``per-arm``) the
+    V^M network's own input standardisation for an MBB arm with a network V^M, a running mean/std for
+    the baseline and for a grid V^M (the reference's ``vi_gd``)."""
+    if options["normalisation"] == "task":
+        return TaskScaledFeatures, {"task": task.source}
+    network = getattr(vm, "model", vm)   # value.load wraps an MLPValue
+    if network is not None and hasattr(network, "obs_mean"):
+        return StandardisedFeatures, {"mean": network.obs_mean.tolist(), "std": network.obs_std.tolist()}
+    return RunningNormFeatures, {}
+
+
 def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
-    """The SB3 model of a cell, from ``baselines/<algo>.yml`` plus the MBB settings."""
+    """The SB3 model of a cell, from ``baselines/<algo>.yml`` plus the MBB settings and the protocol's
+    options (applied before the cell's ``overrides``)."""
+    options = protocol_options(cfg, task)
     hyper = hyperparameters(cfg.algo, _env_id(task))
+    if cfg.algo == "ppo":
+        hyper["vf_coef"] = options["vf_coef"]
+    else:
+        hyper["learning_rate"] = options["td3_lr"]
     hyper.update(cfg.overrides)
     hyper.pop("n_envs", None)
     hyper.pop("n_timesteps", None)
     policy = hyper.pop("policy")
     policy_kwargs = _policy_kwargs(hyper.pop("policy_kwargs", "dict()"))
-    policy_kwargs.update(features_extractor_class=TaskScaledFeatures, features_extractor_kwargs={"task": task.source})
     vm = None
-    if cfg.variant != "baseline":
-        vm = value.load(cfg.vm or default_vm_path(task, cfg.variant, hyper["gamma"]), task=task, gamma=hyper["gamma"])
+    vm_path = cell_vm_path(cfg, task, hyper["gamma"])
+    if vm_path is not None:
+        vm = _load_vm(cfg, task, vm_path, hyper["gamma"])
+    extractor, extractor_kwargs = _features(options, task, vm)
+    policy_kwargs.update(features_extractor_class=extractor, features_extractor_kwargs=extractor_kwargs)
     common = dict(seed=cfg.seed, device="cpu", verbose=0)
     if cfg.algo == "ppo":
         if vm is not None:   # no V^pi head; a ghost V^pi for replays and the gradient figures
@@ -501,7 +558,8 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
                              optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
         policy_kwargs.pop("log_std_init", None)
         model = MBBPPO(policy, env, variant=cfg.variant, value_model=vm, gae_lambda=cfg.lam,
-                       max_grad_norm=math.inf, policy_kwargs=policy_kwargs,
+                       max_grad_norm=math.inf, policy_kwargs=policy_kwargs, kl_stop=options["kl_stop"],
+                       policy_loss=options["policy_loss"], forced_reset=options["forced_reset"],
                        **{k: v for k, v in hyper.items() if k != "gae_lambda"}, **common)
         # The initial policy's spread is the task's [action] init_std in physical units (D8), per action.
         with torch.no_grad():
@@ -564,9 +622,9 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
 
 
 def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dict, total: int, mode: str) -> Path:
-    vm_path = cfg.vm or (str(default_vm_path(task, cfg.variant, hyper["gamma"])) if cfg.variant != "baseline"
-                         else None)
-    env = _make_env(task, cfg.seed)
+    options = protocol_options(cfg, task)
+    vm_path = cell_vm_path(cfg, task, {**hyper, **cfg.overrides}["gamma"])
+    env = _make_env(task, cfg.seed, options["td3_timeout"] if cfg.algo == "td3" else "terminal")
     algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
     episodes, wall_time = 0, 0.0
     if any((run_dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
@@ -582,6 +640,7 @@ def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dic
     config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
               "task_overrides": list(task.overrides), "task_toml": task.source,
               "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
+              "protocol": {"name": cfg.protocol, "options": cfg.protocol_options, "resolved": options},
               "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
               "versions": {"mbb_suite": mbb_suite.__version__, "torch": torch.__version__,
                            "stable_baselines3": __import__("stable_baselines3").__version__}}

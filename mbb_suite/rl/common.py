@@ -73,3 +73,64 @@ def initial_log_std(task: task_lib.Task, physical_std=None) -> np.ndarray:
     half_range = 0.5 * (task.action_high - task.action_low)
     std = task.action_init_std if physical_std is None else physical_std
     return np.log(np.asarray(std, dtype=float) / half_range)
+
+
+class RunningNormFeatures(BaseFeaturesExtractor):
+    """Features = clip((obs - mean) / std, -5, 5) with a running mean/std (the reference's baseline input,
+    OpenAI Baselines' ``RunningMeanStd``): sums start at 0 with ``sumsq = count = eps = 1e-2`` (so the
+    first batch sees mean 0, std 1), std is floored at 0.1, and :meth:`update` adds a batch of raw
+    observations (MBB-PPO calls it with each rollout before the update). The statistics are buffers,
+    saved with the policy."""
+
+    def __init__(self, observation_space: gym.spaces.Box, eps: float = 1e-2, std_floor: float = 0.1,
+                 clip: float = 5.0):
+        super().__init__(observation_space, features_dim=int(observation_space.shape[0]))
+        dim = int(observation_space.shape[0])
+        self.register_buffer("sum", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("sumsq", torch.full((dim,), eps, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(eps, dtype=torch.float64))
+        self.std_floor, self.clip = std_floor, clip
+
+    @torch.no_grad()
+    def update(self, observations: np.ndarray) -> None:
+        x = torch.as_tensor(np.asarray(observations, dtype=np.float64).reshape(-1, self.sum.shape[0]))
+        self.sum += x.sum(0)
+        self.sumsq += x.square().sum(0)
+        self.count += x.shape[0]
+
+    def statistics(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) as float32 tensors."""
+        mean = self.sum / self.count
+        std = torch.sqrt(torch.clamp(self.sumsq / self.count - mean.square(), min=self.std_floor ** 2))
+        return mean.float(), std.float()
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        mean, std = self.statistics()
+        return ((observations - mean) / std).clamp(-self.clip, self.clip)
+
+
+class StandardisedFeatures(BaseFeaturesExtractor):
+    """Features = clip((obs - mean) / std, -5, 5) with fixed constants: in the ``paper`` protocol an MBB
+    arm's policy sees its V^M network's own input standardisation (``MLPValue.obs_mean``/``obs_std``),
+    as the reference code overwrote the policy's input with it."""
+
+    def __init__(self, observation_space: gym.spaces.Box, mean, std, clip: float = 5.0):
+        super().__init__(observation_space, features_dim=int(observation_space.shape[0]))
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean, dtype=np.float32)))
+        self.register_buffer("std", torch.as_tensor(np.asarray(std, dtype=np.float32)))
+        self.clip = clip
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return ((observations - self.mean) / self.std).clamp(-self.clip, self.clip)
+
+
+class TimeoutAsTruncation(gym.Wrapper):
+    """The step limit as a truncation (``terminated=False, truncated=True``), its reward still paid: an
+    off-policy learner then bootstraps the last transition, r + gamma V(s') (the reference TD3's
+    ``done_bool = 0`` at the step limit). Every other event stays terminal."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated and info.get("event") == "timeout":
+            terminated, truncated = False, True
+        return obs, reward, terminated, truncated, info

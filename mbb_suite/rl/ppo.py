@@ -13,6 +13,14 @@ fine-tune V^M only in iterations whose summed Monte-Carlo returns reach the summ
 (reference code rule, D8), and logs ``mbb/vm_updated``. ``baseline`` is plain PPO with its learned
 V^pi, through the same buffer and optimiser, so the arms differ only in the baseline.
 
+``MBBPPO._update`` is SB3's PPO update written out (same minibatches, same arithmetic: with the
+defaults it leaves bit-identical weights) plus the reference code's options (``mbb_suite.rl.protocol``):
+``kl_stop`` skips an epoch's remaining minibatches once a minibatch's mean KL(old || new) reaches it;
+``policy_loss="pg"`` is the reference's A2C objective -mean(A log pi) (no ratio, no clipping);
+``forced_reset`` resets the env at every rollout cut (the cut episode is bootstrapped with V(s_cut),
+the env's step counter carried over); a features extractor with ``update`` (a running normaliser) is
+updated with each rollout's observations before the update.
+
 An MBB run can also train a *ghost* V^pi (``policy_kwargs=dict(ghost_critic=True)``, as the
 reference code did): a 64-64 tanh critic fitted to its own TD(lambda) returns every iteration but
 never used for the advantages. It gives the baseline's advantages on the MBB run's own samples
@@ -113,7 +121,25 @@ class MBBRolloutBuffer(RolloutBuffer):
 
     def __init__(self, *args, standardise: bool = True, **kwargs):
         self.standardise = standardise
+        self.batch_indices = None
         super().__init__(*args, **kwargs)
+
+    def get(self, batch_size: int | None = None):
+        """SB3's minibatch generator (the same permutation from numpy's global stream), which also
+        exposes the current minibatch's flat indices as ``batch_indices``."""
+        assert self.full, ""
+        indices = np.random.permutation(self.buffer_size * self.n_envs)
+        if not self.generator_ready:
+            for name in ("observations", "actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+            self.generator_ready = True
+        if batch_size is None:
+            batch_size = self.buffer_size * self.n_envs
+        start = 0
+        while start < self.buffer_size * self.n_envs:
+            self.batch_indices = indices[start:start + batch_size]
+            yield self._get_samples(self.batch_indices)
+            start += batch_size
 
     def reset(self) -> None:
         super().reset()
@@ -140,12 +166,22 @@ class MBBPPO(PPO):
     """
 
     def __init__(self, policy, env, *, variant: str = "baseline", value_model: torch.nn.Module | None = None,
-                 **kwargs):
+                 kl_stop: float | None = None, policy_loss: str = "clip", forced_reset: bool = False, **kwargs):
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
         if (variant == "baseline") != (value_model is None):
             raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
+        if policy_loss not in ("clip", "pg"):
+            raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
+        if kl_stop is not None and not kl_stop > 0:
+            raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
+        for key in ("target_kl", "clip_range_vf"):
+            if kwargs.get(key) is not None:
+                raise ValueError(f"MBBPPO does not use SB3's {key}; use kl_stop (the reference's KL stop)")
         self.variant = variant
+        self.kl_stop, self.policy_loss, self.forced_reset = kl_stop, policy_loss, forced_reset
+        self.epochs_stopped: list[int] = []   # per update: epochs that the KL stop cut short
+        self._cut_pending = False
         self.vm_updates: list[bool] = []
         self.batch_hooks: list = []   # called as hook(model) with each full batch, before the update
         kwargs.setdefault("rollout_buffer_class", MBBRolloutBuffer)
@@ -160,7 +196,7 @@ class MBBPPO(PPO):
             self._set_vm_trainable(False)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "batch_hooks", "ghost_optimizer", "_ghost_rng"]
+        return [*super()._excluded_save_params(), "batch_hooks", "ghost_optimizer", "_ghost_rng", "_cut_pending"]
 
     @property
     def ghost(self) -> torch.nn.Module | None:
@@ -210,7 +246,93 @@ class MBBPPO(PPO):
                 self.ghost_optimizer.step()
         self.ghost_optimizer.zero_grad()
 
+    def collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps: int) -> bool:
+        """SB3's rollout collection; with ``forced_reset`` the env is first reset at the cut of the previous
+        rollout (not at the first one of a ``learn`` call), keeping its step counter."""
+        if self.forced_reset and getattr(self, "_cut_pending", False):
+            env.set_options({"keep_step_count": True})
+            self._last_obs = env.reset()
+            self._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
+        self._cut_pending = True
+        return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+
+    def _setup_learn(self, *args, **kwargs):
+        self._cut_pending = False   # a learn() call starts from a fresh reset (SB3's)
+        return super()._setup_learn(*args, **kwargs)
+
+    def _renormalise(self, extractor) -> None:
+        """Add the batch to the running normaliser, then recompute the rollout's log-probabilities with
+        the renormalised policy: the reference's old policy is the current one after the normaliser
+        update, so every update starts at ratio 1 and KL 0."""
+        buffer = self.rollout_buffer
+        extractor.update(buffer.observations)
+        shape = buffer.log_probs.shape
+        obs = torch.as_tensor(buffer.observations.reshape(-1, *self.observation_space.shape), device=self.device)
+        actions = torch.as_tensor(buffer.actions.reshape(-1, *self.action_space.shape), device=self.device)
+        with torch.no_grad():
+            log_probs = self.policy.get_distribution(obs).log_prob(actions)
+        buffer.log_probs = log_probs.cpu().numpy().reshape(shape)
+
+    def _old_distribution(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of the rollout policy at every (flattened) batch observation, before the update."""
+        buffer = self.rollout_buffer
+        obs = buffer.observations if buffer.generator_ready else buffer.swap_and_flatten(buffer.observations)
+        with torch.no_grad():
+            dist = self.policy.get_distribution(torch.as_tensor(obs, device=self.device)).distribution
+        return dist.mean, dist.stddev
+
+    def _update(self) -> None:
+        """SB3's PPO update (``PPO.train``) written out, with the KL stop and the A2C objective."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = self.clip_range(self._current_progress_remaining)
+        buffer = self.rollout_buffer
+        old_mean, old_std = self._old_distribution() if self.kl_stop is not None else (None, None)
+        pg_losses, value_losses, kls, stopped = [], [], [], 0
+        for _epoch in range(self.n_epochs):
+            for data in buffer.get(self.batch_size):
+                values, log_prob, _entropy = self.policy.evaluate_actions(data.observations, data.actions)
+                values, advantages = values.flatten(), data.advantages
+                if self.policy_loss == "clip":
+                    ratio = torch.exp(log_prob - data.old_log_prob)
+                    policy_loss = -torch.min(advantages * ratio,
+                                             advantages * torch.clamp(ratio, 1 - clip_range, 1 + clip_range)).mean()
+                else:   # the reference's A2C: the plain score-function loss, no ratio
+                    policy_loss = -(advantages * log_prob).mean()
+                value_loss = torch.nn.functional.mse_loss(data.returns, values)
+                loss = policy_loss + self.vf_coef * value_loss   # entropy coefficient 0 (D8)
+                if self.ent_coef:
+                    loss = loss - self.ent_coef * _entropy.mean()
+                pg_losses.append(policy_loss.item())
+                value_losses.append(value_loss.item())
+                if self.kl_stop is not None:
+                    idx = torch.as_tensor(buffer.batch_indices)
+                    with torch.no_grad():
+                        new = self.policy.get_distribution(data.observations).distribution
+                        old = torch.distributions.Normal(old_mean[idx], old_std[idx])
+                        kl = torch.distributions.kl_divergence(old, new).sum(-1).mean().item()
+                    kls.append(kl)
+                    if kl >= self.kl_stop:   # skip this epoch's remaining minibatches
+                        stopped += 1
+                        break
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                self.policy.optimizer.step()
+            self._n_updates += 1
+        self.epochs_stopped.append(stopped)
+        self.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
+        self.logger.record("train/value_loss", float(np.mean(value_losses)))
+        if kls:
+            self.logger.record("train/kl", float(np.mean(kls)))
+            self.logger.record("train/epochs_kl_stopped", stopped)
+        self.logger.record("train/std", torch.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
     def train(self) -> None:
+        extractor = self.policy.features_extractor
+        if hasattr(extractor, "update"):   # a running normaliser: updated with the batch before the update,
+            self._renormalise(extractor)   # and the old policy re-evaluated with it (as Baselines' oldpi)
         if self.ghost is not None:
             self._train_ghost()
         for hook in self.batch_hooks:
@@ -220,6 +342,6 @@ class MBBPPO(PPO):
             self._set_vm_trainable(update)
             self.vm_updates.append(update)
             self.logger.record("mbb/vm_updated", int(update))
-        super().train()
+        self._update()
         if self.variant != "baseline":
             self._set_vm_trainable(False)

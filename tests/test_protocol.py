@@ -1,0 +1,229 @@
+"""The training protocols (mbb_suite.rl.protocol): each option changes exactly what it says."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from mbb_suite import task as task_lib
+from mbb_suite._io import UserError
+from mbb_suite.experiments import runner
+from mbb_suite.experiments.runner import RunConfig
+from mbb_suite.rl import protocol
+from mbb_suite.rl.common import RunningNormFeatures, StandardisedFeatures, TaskScaledFeatures, TimeoutAsTruncation
+
+SMALL = {"n_steps": 128, "batch_size": 64}
+
+
+def _model(variant="baseline", proto="fair", options=None, task="car", algo="ppo", overrides=SMALL, seed=0):
+    cfg = RunConfig(task=task, algo=algo, variant=variant, lam=0.95, seed=seed, protocol=proto,
+                    protocol_options=options or {}, overrides=dict(overrides))
+    t = cfg.load_task()
+    return runner.build_model(cfg, t, runner._make_env(t, seed)), cfg, t
+
+
+def _steps_counter(model):
+    counter = {"n": 0}
+    step = model.policy.optimizer.step
+
+    def counted(*args, **kwargs):
+        counter["n"] += 1
+        return step(*args, **kwargs)
+
+    model.policy.optimizer.step = counted
+    return counter
+
+
+def test_protocols_resolve_per_task_and_refuse_bad_options():
+    car, quad, trap = (task_lib.load(n) for n in ("car", "quadrotor", "trap_goal"))
+    assert protocol.resolve("fair", {}, car) == {**protocol.FAIR, "kl_stop": None}
+    paper = protocol.resolve("paper", {}, car)
+    assert paper["kl_stop"] == 0.5 and paper["vm_source"] == "reference" and paper["forced_reset"]
+    assert protocol.resolve("paper", {}, quad)["kl_stop"] == 0.015
+    assert protocol.resolve("paper", {}, trap)["kl_stop"] == 0.05
+    assert protocol.resolve("paper", {}, quad)["vm_source"] == "suite"   # no reference V^M recovered
+    assert protocol.resolve("fair", {"kl_stop": 0.2}, car)["kl_stop"] == 0.2
+    for options, word in [({"kl": 1}, "'kl' is unknown"), ({"kl_stop": -1}, "kl_stop"),
+                          ({"forced_reset": "yes"}, "forced_reset"), ({"normalisation": "none"}, "normalisation"),
+                          ({"vf_coef": 0}, "vf_coef")]:
+        with pytest.raises(UserError, match=word):
+            RunConfig(task="car", protocol_options=options)
+    with pytest.raises(UserError, match="unknown protocol 'papr'"):
+        RunConfig(task="car", protocol="papr")
+
+
+def test_cell_names_carry_the_protocol():
+    assert RunConfig(task="car", lam=0.95).cell == "ppo-baseline-lam0.95"
+    assert RunConfig(task="car", lam=0.95, protocol="paper").cell == "ppo-baseline-lam0.95-paper"
+    a = RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "none"}).cell
+    b = RunConfig(task="car", protocol="paper", protocol_options={"forced_reset": False}).cell
+    assert a.startswith("ppo-baseline-lam1-paper-o") and a != b
+
+
+def test_fair_update_is_sb3s_ppo_update_bit_for_bit():
+    ours, _, _ = _model("baseline")      # building a model seeds every generator: build, then learn
+    ours.learn(256)
+    sb3, _, _ = _model("baseline")
+    sb3._update = lambda: PPO.train(sb3)   # SB3's own update on the same rollouts
+    sb3.learn(256)
+    for (name, a), (_, b) in zip(ours.policy.state_dict().items(), sb3.policy.state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+def test_kl_stop_skips_the_rest_of_each_epoch():
+    free, _, _ = _model("baseline", options={"kl_stop": 1e9})
+    n_free = _steps_counter(free)
+    free.learn(128)
+    assert n_free["n"] == 10 * 2 and free.epochs_stopped == [0]     # 10 epochs x 2 minibatches
+    tight, _, _ = _model("baseline", options={"kl_stop": 1e-12})
+    n_tight = _steps_counter(tight)
+    tight.learn(128)
+    # epoch 1: the first minibatch is at KL 0 and steps, the second is past the threshold and the epoch
+    # ends; every later epoch starts past it: one step in all, ten epochs cut short
+    assert n_tight["n"] == 1 and tight.epochs_stopped == [10]
+
+
+def test_a2c_objective_is_the_score_function():
+    one = {"n_steps": 128, "batch_size": 128, "n_epochs": 1}
+    clip, _, _ = _model("vi-fixed", overrides=one)
+    clip.learn(128)
+    pg, _, _ = _model("vi-fixed", options={"policy_loss": "pg"}, overrides=one)
+    pg.learn(128)
+    # at ratio 1 the clipped surrogate's gradient is the score function's: one step leaves equal weights
+    for (name, a), (_, b) in zip(clip.policy.state_dict().items(), pg.policy.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-6), name
+    many = {"n_steps": 128, "batch_size": 32, "n_epochs": 10, "learning_rate": 3e-2}
+    clip, _, _ = _model("vi-fixed", overrides=many)
+    clip.learn(128)
+    pg, _, _ = _model("vi-fixed", options={"policy_loss": "pg"}, overrides=many)
+    pg.learn(128)
+    assert not torch.allclose(clip.policy.log_std, pg.policy.log_std)   # no ratio, no clipping afterwards
+
+
+class _ResetLog(TimeoutAsTruncation.__base__):
+    """Records every reset's options and the env's step counter before and after it."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.log = []
+
+    def reset(self, **kwargs):
+        before = self.env.unwrapped._steps
+        out = self.env.reset(**kwargs)
+        self.log.append(((kwargs.get("options") or {}).get("keep_step_count", False), before,
+                         self.env.unwrapped._steps))
+        return out
+
+
+@pytest.mark.parametrize("forced", [False, True])
+def test_forced_reset_at_the_cut_keeps_the_step_counter(forced, monkeypatch):
+    made = []
+    make = runner.envs.make
+
+    def logged(task, *a, **k):
+        env = _ResetLog(make(task, *a, **k))
+        made.append(env)
+        return env
+
+    monkeypatch.setattr(runner.envs, "make", logged)
+    model, _, _ = _model("baseline", options={"forced_reset": forced})
+    model.learn(3 * 128)
+    forced_resets = [entry for entry in made[-1].log if entry[0]]
+    if not forced:
+        assert forced_resets == []
+        return
+    assert len(forced_resets) == 2                       # at the cuts before rollouts 2 and 3
+    for _, before, after in forced_resets:
+        assert after == before and before > 0            # the new episode keeps the counter
+
+
+def test_env_reset_can_keep_the_step_count():
+    env = runner.envs.make(task_lib.load("car", ["timing.max_steps=6"]))
+    env.reset(seed=0)
+    for _ in range(4):
+        env.step(np.zeros(2))
+    env.reset(seed=1, options={"keep_step_count": True})
+    assert env.unwrapped._steps == 4
+    events = []
+    for _ in range(2):
+        events.append(env.step(np.zeros(2))[4]["event"])
+    assert events[-1] == "timeout"                       # 4 + 2 = the step limit
+    env.reset(seed=2)
+    assert env.unwrapped._steps == 0
+
+
+def test_per_arm_normalisation():
+    fair_base, _, _ = _model("baseline")
+    fair_mbb, _, _ = _model("vi-fixed")
+    assert isinstance(fair_base.policy.features_extractor, TaskScaledFeatures)
+    assert isinstance(fair_mbb.policy.features_extractor, TaskScaledFeatures)
+    suite_vm = {"vm_source": "suite"}
+    mbb, _, _ = _model("vi-fixed", "paper", suite_vm)
+    extractor = mbb.policy.features_extractor
+    assert isinstance(extractor, StandardisedFeatures)    # the V^M network's own standardisation
+    network = mbb.value_model.model
+    assert torch.equal(extractor.mean, network.obs_mean) and torch.equal(extractor.std, network.obs_std)
+    base, _, _ = _model("baseline", "paper", suite_vm)
+    running = base.policy.features_extractor
+    assert isinstance(running, RunningNormFeatures)
+    mean, std = running.statistics()
+    assert torch.all(mean == 0) and torch.allclose(std, torch.ones_like(std))   # Baselines' initial state
+    base.learn(128)
+    obs = base.rollout_buffer.observations.reshape(-1, base.observation_space.shape[0]).astype(np.float64)
+    mean, std = running.statistics()
+    expected_mean = obs.sum(0) / (len(obs) + 1e-2)
+    assert np.allclose(mean.numpy(), expected_mean, rtol=1e-5, atol=1e-5)
+    var = (obs ** 2).sum(0) / (len(obs) + 1e-2) + 1e-2 / (len(obs) + 1e-2) - expected_mean ** 2
+    assert np.allclose(std.numpy(), np.sqrt(np.maximum(var, 0.01)), rtol=1e-4)
+    x = torch.as_tensor(obs[:5], dtype=torch.float32)
+    assert torch.all(running(x).abs() <= 5.0)
+
+
+def test_running_normaliser_restarts_each_update_at_ratio_one():
+    model, _, _ = _model("baseline", "paper", {"vm_source": "suite", "kl_stop": 1e-12})
+    n = _steps_counter(model)
+    model.learn(128)
+    # KL 0 at the first minibatch only if the old policy was re-evaluated after the normaliser update
+    assert n["n"] == 1
+
+
+def test_vf_coef_and_td3_settings_follow_the_protocol():
+    assert _model("baseline")[0].vf_coef == 0.5
+    assert _model("baseline", "paper", {"vm_source": "suite"})[0].vf_coef == 1.0
+    fast = {"learning_starts": 10_000, "buffer_size": 1000}
+    assert _model("baseline", algo="td3", overrides=fast)[0].learning_rate == 1e-3
+    assert _model("baseline", "paper", algo="td3", overrides=fast)[0].learning_rate == 3e-4
+
+
+@pytest.mark.parametrize("timeout", ["terminal", "truncation"])
+def test_td3_step_limit_as_truncation_is_bootstrapped(timeout):
+    cfg = RunConfig(task="car", task_set=("timing.max_steps=5",), algo="td3", protocol_options={"td3_timeout": timeout},
+                    overrides={"learning_starts": 10_000, "buffer_size": 1000})
+    t = cfg.load_task()
+    model = runner.build_model(cfg, t, runner._make_env(t, 0, timeout))
+    model.learn(60)
+    buffer = model.replay_buffer
+    timeouts, dones = buffer.timeouts[:buffer.pos, 0], buffer.dones[:buffer.pos, 0]
+    if timeout == "terminal":
+        assert timeouts.sum() == 0 and dones.sum() >= 1
+    else:
+        assert timeouts.sum() >= 1 and np.all(dones[timeouts > 0] == 1)   # done, but bootstrapped
+
+
+def test_config_json_records_the_resolved_protocol(tmp_path):
+    cfg = RunConfig(task="car", variant="baseline", timesteps=128, out=str(tmp_path), protocol="paper",
+                    protocol_options={"vm_source": "suite"}, overrides=SMALL, eval_every=128, eval_episodes=1)
+    run_dir = runner.train(cfg, progress="none")
+    assert run_dir.parent.name.startswith("ppo-baseline-lam1-paper-o")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["protocol"]["name"] == "paper" and config["protocol"]["options"] == {"vm_source": "suite"}
+    assert config["protocol"]["resolved"]["kl_stop"] == 0.5 and config["protocol"]["resolved"]["forced_reset"]
+
+
+def test_option_flags_parse_as_toml_values():
+    assert runner.parse_options(["kl_stop=0.5", "forced_reset=true", "normalisation=per-arm"]) == {
+        "kl_stop": 0.5, "forced_reset": True, "normalisation": "per-arm"}
+    with pytest.raises(UserError, match="KEY=VALUE"):
+        runner.parse_options(["kl_stop"])
