@@ -138,6 +138,8 @@ LAZY_COMMANDS = {
             "MPC value dataset: solve problem (15) from sampled free starts, label the states with their "
             "discounted return, render the rays, save an .npz (resumable)"),
     "fit": ("mbb_suite.value.fit", "add_fit_parser", "train the MLP V^M on VI samples or a labelled MPC dataset"),
+    "import-reference": ("mbb_suite.value.reference", "add_import_reference_parser",
+                         "convert the reference code's car V^M (baselines/reference/) into suite artifacts"),
     "train": ("mbb_suite.experiments.runner", "add_train_parser",
               "train PPO/TD3 with or without V^M (one resumable cell)"),
     "eval": ("mbb_suite.experiments.evaluate", "add_eval_parser",
@@ -206,7 +208,7 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
 
     from mbb_suite.experiments import preflight   # light: numpy only
 
-    _add_lazy(sub, ("vi", "mpc", "fit", "train", "eval"), load)
+    _add_lazy(sub, ("vi", "mpc", "fit", "import-reference", "train", "eval"), load)
     preflight.add_preflight_parser(sub)
     _add_lazy(sub, ("sweep", "curves", "figure", "replay"), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too

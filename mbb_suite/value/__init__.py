@@ -16,6 +16,12 @@ Every artifact records the resolved task it was built for (``metadata["task_toml
 same ``model_hash`` (reduced model and its sets, arena, rewards, dt), an MLP for every task with the
 same ``value_hash`` (that plus the scene its rays see), so ``car`` and ``car_v0`` share artifacts.
 
+D6 guard: an artifact whose V^M is not discounted ``gamma`` per env step records
+``discount_override: true`` with its ``discount_per_backup`` and ``vi_dt`` (the imported reference car
+V^M, :mod:`mbb_suite.value.reference`; a VI with ``[vi] discount_per_backup``). ``load`` with a
+``gamma`` refuses it (``ValueError`` naming ``discount_per_backup``) unless ``discount_override=True``;
+without ``gamma`` it loads.
+
 Integrity: every artifact records ``metadata["payload_sha256"]``, the sha256 of its payload -- for a
 ``.pt`` the state_dict tensors (names in sorted order, each with its dtype, shape and bytes) plus
 ``obs_dim`` and ``hidden`` (:func:`mlp_sha256`); for an ``.npz`` every array but ``metadata``
@@ -94,9 +100,13 @@ class _MLPArtifact(ValueFunction):
 
 
 def check_metadata(metadata: dict, source: str, task=None, gamma: float | None = None,
-                   field: str = "value_hash") -> None:
+                   field: str = "value_hash", discount_override: bool = False) -> None:
     """Raise ``ValueError`` naming the field where an artifact disagrees with ``task`` / ``gamma``
-    (``field``: ``value_hash`` for observation-based artifacts, ``model_hash`` for grids)."""
+    (``field``: ``value_hash`` for observation-based artifacts, ``model_hash`` for grids). Given a
+    ``gamma``, an artifact marked ``discount_override`` is refused (field ``discount_per_backup``)
+    unless ``discount_override=True``."""
+    from mbb_suite.vi import check_discount
+
     if task is not None:
         task = task_lib.load(task)
         want = getattr(task, field)
@@ -104,6 +114,7 @@ def check_metadata(metadata: dict, source: str, task=None, gamma: float | None =
             raise ValueError(f"{source}: field '{field}': artifact was built for task {metadata.get('task')!r} "
                              f"with {field} {metadata.get(field)!r}, but {task.label} has {want!r} (its reduced "
                              f"model, goal, obstacles, rewards or sensors differ: rebuild the artifact)")
+    check_discount(metadata, source, gamma, discount_override)
     if gamma is not None and not math.isclose(float(metadata.get("gamma", math.nan)), float(gamma), abs_tol=1e-12):
         raise ValueError(f"{source}: field 'gamma': artifact has {metadata.get('gamma')!r}, expected {gamma!r} "
                          f"(V^M must be discounted like the RL objective, D6)")
@@ -187,9 +198,12 @@ def _artifact_task(metadata: dict, path: Path, task) -> task_lib.Task:
     return task_lib.loads(metadata["task_toml"], f"<task recorded in {path}>")
 
 
-def load(path: "str | Path", task=None, gamma: float | None = None) -> ValueFunction:
+def load(path: "str | Path", task=None, gamma: float | None = None, *,
+         discount_override: bool = False) -> ValueFunction:
     """Load a V^M artifact (``.npz`` VI grid or ``.pt`` MLP) and check it against ``task``/``gamma``
-    (``task=None``: the task the artifact records)."""
+    (``task=None``: the task the artifact records). ``discount_override=True`` accepts, with a
+    ``gamma``, an artifact that discounts per backup instead of by ``gamma`` (D6 overridden: the
+    imported reference car V^M); without it such an artifact is refused whenever ``gamma`` is given."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"V^M artifact {path} not found (build it with `mbb-suite vi` / `mbb-suite fit`)")
@@ -197,12 +211,12 @@ def load(path: "str | Path", task=None, gamma: float | None = None) -> ValueFunc
         from mbb_suite import vi
 
         metadata = read_metadata(path)
-        check_metadata(metadata, str(path), task, gamma, field="model_hash")
+        check_metadata(metadata, str(path), task, gamma, field="model_hash", discount_override=discount_override)
         loaded = _artifact_task(metadata, path, task)
-        return GridValue(vi.load(path, loaded, gamma), loaded.obs_dim)
+        return GridValue(vi.load(path, loaded, gamma, discount_override=discount_override), loaded.obs_dim)
     if path.suffix == ".pt":
         payload = _read_pt(path)
-        check_metadata(payload["metadata"], str(path), task, gamma)
+        check_metadata(payload["metadata"], str(path), task, gamma, discount_override=discount_override)
         model = MLPValue(payload["obs_dim"], tuple(payload["hidden"]))
         model.load_state_dict(payload["state_dict"])
         return _MLPArtifact(model, payload["metadata"])

@@ -10,6 +10,10 @@ the VI grid is ``<data>/vi_<task>.npz`` if it exists, else the shipped ``baselin
 the MPC dataset is ``<data>/mpc_<task>.npz``; the network is written to
 ``<data>/vm_<source>_<task>.pt``. A shipped artifact in ``baselines/`` is only written with an
 explicit ``--out`` there, and only replaced with ``--force`` too.
+
+A VI grid solved with ``[vi] discount_per_backup`` (D6 overridden) is only fit with
+``--discount-override``; the network then records ``discount_override``, ``discount_per_backup`` and
+``vi_dt`` of its grid, so loading it with a ``gamma`` needs ``discount_override=True`` too.
 """
 
 from __future__ import annotations
@@ -26,12 +30,12 @@ from mbb_suite.value import fit_mlp, render_observations, sample_free_states, sa
 
 
 def vi_dataset(vi_path: "str | Path", task, n: int, seed: int, gamma: float | None = None,
-               progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+               progress: bool = True, discount_override: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
     """Observations (rays rendered in MuJoCo) and VI labels of ``n`` free states."""
     from mbb_suite import vi
 
     task = task_lib.load(task)
-    result = vi.load(vi_path, task, gamma)
+    result = vi.load(vi_path, task, gamma, discount_override=discount_override)
     grid = result.grid
     states = sample_free_states(task, np.array(grid.low), np.array(grid.high), n, seed)
     obs, kept = render_observations(task, states, progress)
@@ -56,7 +60,7 @@ def mpc_dataset(path: "str | Path", task, gamma: float | None = None) -> tuple[n
 
 def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, data_path=None, n: int = 50_000,
         epochs: int = 300, seed: int = 0, gamma: float = 0.998, progress: bool = True,
-        force: bool = False) -> tuple[Path, dict]:
+        force: bool = False, discount_override: bool = False) -> tuple[Path, dict]:
     """Fit the MLP V^M and save it (default paths in the module docstring); returns ``(path, metrics)``."""
     task = task_lib.load(task)
     start = time.time()
@@ -65,7 +69,8 @@ def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, dat
     out = paths.output_path(out, f"vm_{source}_{task.name}.pt", force)   # refused before any work
     if source == "vi":
         vi_path = Path(vi_path) if vi_path else paths.find_input(f"vi_{task.name}.npz")
-        obs, labels, origin = vi_dataset(vi_path, task, n, seed, gamma, progress)
+        extra = {"discount_override": True} if discount_override else {}
+        obs, labels, origin = vi_dataset(vi_path, task, n, seed, gamma, progress, **extra)
         origin_path = vi_path
     elif source == "mpc":
         data_path = Path(data_path) if data_path else paths.find_input(f"mpc_{task.name}.npz", shipped=False)
@@ -78,6 +83,9 @@ def fit(task, source: str, out: "str | Path | None" = None, *, vi_path=None, dat
                 "task_toml": task.source, "gamma": gamma, "dt": task.dt, "source": source,
                 "origin": str(origin_path), "origin_metadata": origin, "n_samples": int(len(labels)),
                 "fit": metrics, "seconds": round(time.time() - start, 1), "version": mbb_suite.__version__}
+    if origin.get("discount_override"):      # the labels' discount is the grid's, not gamma per step
+        metadata.update(discount_override=True, discount_per_backup=origin.get("discount_per_backup"),
+                        vi_dt=origin.get("vi_dt"))
     save_mlp(out, model, metadata)
     return out, metrics
 
@@ -96,6 +104,9 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--epochs", type=int, default=300)
     p.add_argument("--gamma", type=float, default=0.998)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--discount-override", action="store_true",
+                   help="accept a VI grid whose discount overrides D6 ([vi] discount_per_backup); the network "
+                        "records the override")
     p.add_argument("--out", help="output .pt (default <data>/vm_<source>_<task>.pt, <data> = $MBB_DATA or ./data)")
     p.add_argument("--force", action="store_true", help="allow --out to replace an existing shipped artifact in baselines/")
     p.set_defaults(func=_run_fit)
@@ -112,7 +123,8 @@ def _run_fit(args) -> int:
 
     torch.set_num_threads(1)   # a 64-64 MLP gains nothing from threads; two oversubscribe 2 cores
     out, m = fit(args.task, args.source, args.out, vi_path=args.vi, data_path=args.data, n=args.n,
-                 epochs=args.epochs, seed=args.seed, gamma=args.gamma, force=getattr(args, "force", False))
+                 epochs=args.epochs, seed=args.seed, gamma=args.gamma, force=getattr(args, "force", False),
+                 discount_override=getattr(args, "discount_override", False))
     print(f"V^M fit on {m['n_train']} samples: train MSE {m['train_mse']:.1f} R^2 {m['train_r2']:.3f} | "
           f"held-out ({m['n_test']}) MSE {m['test_mse']:.1f} R^2 {m['test_r2']:.3f}")
     print(f"wrote {out}")

@@ -20,6 +20,13 @@ V^M is in env reward units and env time (D6). Grid nodes where an event holds ar
 the event's reward. ``max`` takes ``max_a Q``; ``boltzmann`` (the paper's) takes ``Σ_a p_a Q_a`` with
 ``p_a ∝ exp(Q_a / (100 τ))``.
 
+Overriding D6. The optional ``[vi] discount_per_backup = d`` (in (0, 1]) replaces ``γ^(Δt/dt)`` by
+``d`` per backup, as the reference code did (0.93 per 0.6 s car backup); an event at sub-step ``j``
+is then discounted ``d^(j / substeps)``, the same fraction of the backup. Such an artifact records
+``discount_override: true`` (and still the γ it is meant to be used with): :func:`load` with a
+``gamma`` refuses it (``ValueError`` naming ``discount_per_backup``) unless called with
+``discount_override=True``.
+
 Conventions worth knowing: a terminal node holds the reward itself, so a state ``k`` env steps before
 an event gets ``γ^k R`` (the env's return is ``γ^(k-1) R``: V^M is low by one factor γ ≈ 0.2 %). The
 env's timeout is not modelled (infinite horizon).
@@ -66,6 +73,7 @@ __all__ = [
     "EVENTS", "Grid", "VISettings", "VIResult", "read_settings", "classify", "solve", "bellman_residual",
     "save", "load", "greedy_policy", "add_vi_parser", "run_vi", "DEFAULT_GAMMA",
     "npz_sha256", "read_npz", "read_npz_artifact", "save_npz", "verify_checksum", "CHECKSUM_KEY",
+    "discounting", "check_discount",
 ]
 
 DEFAULT_GAMMA = 0.998            # PPO's discount (D8); TD3 uses 0.99
@@ -159,6 +167,7 @@ class VISettings:
     policy_action_size: tuple[int, int]
     policy_dt: float
     policy_substeps: int
+    discount_per_backup: float | None = None   # overrides gamma ** (dt / task dt) per backup (D6 overridden)
 
     def replace(self, **changes) -> "VISettings":
         data = {f: getattr(self, f) for f in self.__dataclass_fields__}
@@ -252,6 +261,10 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
     tolerance = top.number("tolerance", positive=True)
     max_sweeps = top.integer("max_sweeps", positive=True)
     block_size = top.integer("block_size", 16384, positive=True)
+    discount_per_backup = top.number("discount_per_backup", None)
+    if discount_per_backup is not None and not 0.0 < discount_per_backup <= 1.0:
+        raise top.error("discount_per_backup", f"must be in (0, 1] (the discount of one {dt:g} s backup), "
+                                               f"got {discount_per_backup!r}")
 
     pol = top.sub("policy", required=False)
     if pol is None:
@@ -267,7 +280,7 @@ def read_settings(task: "str | Path | task_lib.Task", grid_size=None) -> VISetti
         action_high=tuple(map(float, a_high)), dt=dt, substeps=substeps, integrator=integrator,
         margin=margin, mode=mode, temperature=temperature, tolerance=tolerance, max_sweeps=max_sweeps,
         block_size=block_size, policy_action_size=policy_action_size, policy_dt=policy_dt,
-        policy_substeps=policy_substeps,
+        policy_substeps=policy_substeps, discount_per_backup=discount_per_backup,
     )
 
 
@@ -310,9 +323,18 @@ def _step_fn(integrator: str):
     return models.rk4_step if integrator == "rk4" else models.euler_step
 
 
-def _transitions(task, model, grid: Grid, states, actions, dt, substeps, integrator, margin, gamma):
+def discounting(settings: VISettings, gamma: float, task: task_lib.Task) -> tuple[float, float]:
+    """``(base, unit)``: a value ``t`` seconds ahead is discounted ``base ** (t / unit)``. D6:
+    ``(gamma, task.dt)``; with ``settings.discount_per_backup`` set: ``(discount_per_backup, settings.dt)``."""
+    if settings.discount_per_backup is not None:
+        return float(settings.discount_per_backup), float(settings.dt)
+    return float(gamma), float(task.dt)
+
+
+def _transitions(task, model, grid: Grid, states, actions, dt, substeps, integrator, margin, base, unit):
     """For states ``(P, D)`` and actions ``(A, 2)``: grid coordinates of s' ``(P, A, D)`` and the
-    discounted terminal value ``(P, A)`` (NaN where no event happened during the step)."""
+    discounted terminal value ``(P, A)`` (NaN where no event happened during the step); an event
+    ``t`` seconds into the step is discounted ``base ** (t / unit)`` (:func:`discounting`)."""
     step = _step_fn(integrator)
     p, a = states.shape[0], actions.shape[0]
     s = np.broadcast_to(states[:, None, :], (p, a, states.shape[1])).astype(float)
@@ -325,7 +347,7 @@ def _transitions(task, model, grid: Grid, states, actions, dt, substeps, integra
         s = step(model, s, act, h)
         code = classify(task, s, margin)
         hit = alive & (code != NONE)
-        terminal[hit] = values[code[hit]] * gamma ** (j * h / task.dt)
+        terminal[hit] = values[code[hit]] * base ** (j * h / unit)
         alive &= ~hit
     return grid.coords(s), terminal
 
@@ -337,11 +359,12 @@ def _build_tables(task, settings: VISettings, gamma: float, free_states: np.ndar
     coords = np.empty((n, na, dim), dtype=np.float32)
     terminal = np.empty((n, na), dtype=np.float32)
     block = max(1, min(settings.block_size, 250_000 // max(na, 1)))   # keeps the temporaries in cache
+    base, unit = discounting(settings, gamma, task)
     for lo in tqdm(range(0, n, block), desc=f"vi {task.name}: transitions", disable=not progress or not interactive(),
                    leave=False):
         hi = min(lo + block, n)
         c, t = _transitions(task, model, settings.grid, free_states[lo:hi], actions, settings.dt,
-                            settings.substeps, settings.integrator, settings.margin, gamma)
+                            settings.substeps, settings.integrator, settings.margin, base, unit)
         coords[lo:hi], terminal[lo:hi] = c, t
     return coords, terminal
 
@@ -408,7 +431,9 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
           grid_size=None, progress: bool = True, max_sweeps: int | None = None) -> VIResult:
     """Run value iteration for a task; returns the :class:`VIResult`.
 
-    ``gamma`` is the RL discount per env step (each backup discounts by ``gamma ** (Δt / dt)``).
+    ``gamma`` is the RL discount per env step (each backup discounts by ``gamma ** (Δt / dt)``, or by
+    ``settings.discount_per_backup`` when the task's ``[vi]`` sets it: D6 overridden, recorded as
+    ``metadata["discount_override"]``).
     ``settings`` default to the task's ``[vi]`` table; ``grid_size`` overrides its grid size and
     ``max_sweeps`` its sweep limit (if the limit is hit first, ``metadata["converged"]`` is False).
     """
@@ -432,7 +457,8 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
     table_seconds = time.perf_counter() - started
 
     shape, strides, periodic = grid.kernel_args()
-    discount = gamma ** (settings.dt / task.dt)
+    base, unit = discounting(settings, gamma, task)
+    discount = base ** (settings.dt / unit)
     mode = _mode_code(settings.mode)
     scale = BOLTZMANN_SCALE * settings.temperature
     blocks = _sweep_blocks(free.size, settings.block_size)
@@ -482,6 +508,8 @@ def solve(task: "str | Path | task_lib.Task", gamma: float = DEFAULT_GAMMA, sett
         "seconds": elapsed, "table_seconds": table_seconds,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    if settings.discount_per_backup is not None:
+        metadata["discount_override"] = True      # D6 overridden: the backup is not gamma ** (vi_dt / dt)
     return VIResult(grid, values.reshape(grid.size), events.reshape(grid.size),
                     np.asarray(history, dtype=float).reshape(-1, 3), metadata)
 
@@ -498,14 +526,15 @@ def _residual(values, free, shape, strides, periodic, coords, terminal, discount
 def bellman_residual(result: VIResult, task: "str | Path | task_lib.Task") -> float:
     """``max |T V − V|`` over the free nodes of a solution: one more synchronous backup."""
     task = task_lib.load(task).reduced()
-    _check(result.metadata, task, result.gamma, "<in memory>")
+    _check(result.metadata, task, result.gamma, "<in memory>", discount_override=True)
     settings = result.settings
     values = np.ascontiguousarray(result.values, dtype=float).ravel()
     free = np.flatnonzero(result.events.ravel() == NONE)
     coords, terminal = _build_tables(task, settings, result.gamma, result.grid.points()[free], progress=False)
     shape, strides, periodic = result.grid.kernel_args()
+    base, unit = discounting(settings, result.gamma, task)
     return _residual(values, free, shape, strides, periodic, coords, terminal,
-                     result.gamma ** (settings.dt / task.dt), _mode_code(settings.mode),
+                     base ** (settings.dt / unit), _mode_code(settings.mode),
                      BOLTZMANN_SCALE * settings.temperature, _sweep_blocks(free.size, settings.block_size))
 
 
@@ -599,27 +628,48 @@ def save(result: VIResult, path: "str | Path") -> Path:
     return save_npz(path, arrays, result.metadata)
 
 
-def _check(metadata: dict, task: task_lib.Task, gamma: float | None, source: str) -> None:
+def check_discount(metadata: dict, source: str, gamma: float | None, discount_override: bool = False) -> None:
+    """D6 guard: an artifact marked ``discount_override`` (its V^M discounts ``discount_per_backup`` per
+    ``vi_dt`` backup, not ``gamma`` per env step) is refused when the caller gives a ``gamma``, unless the
+    caller also says ``discount_override=True`` (``ValueError`` naming ``discount_per_backup``)."""
+    if gamma is None or discount_override or not metadata.get("discount_override"):
+        return
+    per, vi_dt = metadata.get("discount_per_backup"), metadata.get("vi_dt")
+    per = f"{per:g}" if isinstance(per, (int, float)) else repr(per)
+    vi_dt = f"{vi_dt:g}" if isinstance(vi_dt, (int, float)) else repr(vi_dt)
+    raise ValueError(f"{source}: field 'discount_per_backup': artifact discounts {per} per {vi_dt} s backup, "
+                     f"not gamma per step (D6 overridden); pass discount_override=True to use it")
+
+
+def _check(metadata: dict, task: task_lib.Task, gamma: float | None, source: str,
+           discount_override: bool = False) -> None:
     """A VI grid is valid for every task with its model hash (reduced model and its sets, arena,
-    rewards, tilt, dt): e.g. ``car`` and ``car_v0`` share one; a changed goal or model refuses it."""
+    rewards, tilt, dt): e.g. ``car`` and ``car_v0`` share one; a changed goal or model refuses it.
+    With a ``gamma``, an artifact whose discount overrides D6 needs ``discount_override=True``
+    (:func:`check_discount`)."""
     if metadata.get("model_hash") != task.model_hash:
         raise ValueError(f"{source}: field 'model_hash': artifact was solved for task {metadata.get('task')!r} "
                          f"with model hash {metadata.get('model_hash')!r}, but {task.label} has "
                          f"{task.model_hash!r} (its reduced model, goal, obstacles or rewards differ: "
                          f"re-run `mbb-suite vi --task {task.name}`)")
+    check_discount(metadata, source, gamma, discount_override)
     if gamma is not None and not math.isclose(float(metadata.get("gamma", math.nan)), float(gamma),
                                               rel_tol=0.0, abs_tol=1e-12):
         raise ValueError(f"{source}: field 'gamma': artifact has gamma={metadata.get('gamma')!r}, caller expects "
                          f"gamma={gamma!r} (D6: V^M must use the RL discount)")
 
 
-def load(path: "str | Path", task: "str | Path | task_lib.Task", gamma: float | None) -> VIResult:
+def load(path: "str | Path", task: "str | Path | task_lib.Task", gamma: float | None, *,
+         discount_override: bool = False) -> VIResult:
     """Load an artifact and check it against ``task`` (its model hash) and ``gamma``.
 
     Raises ``ValueError`` naming the field (``model_hash``, ``gamma``, or a missing array)
     when the artifact does not match, and naming the file when it is unreadable (truncated) or its
     payload checksum does not match (corrupt or edited); an artifact without a checksum loads with a
     warning (:func:`verify_checksum`). ``gamma=None`` skips the γ check (for inspection only).
+    An artifact with ``discount_override: true`` (``[vi] discount_per_backup``, the imported reference
+    grid) is refused when ``gamma`` is given (field ``discount_per_backup``) unless
+    ``discount_override=True``.
     """
     path = Path(path)
     task = task_lib.load(task)
@@ -630,7 +680,7 @@ def load(path: "str | Path", task: "str | Path | task_lib.Task", gamma: float | 
             raise ValueError(f"{path}: field '{key}': missing from the artifact")
     values, events, history = data["values"], data["events"], data["history"]
     axes = [data[f"axis_{d}"] for d in range(values.ndim) if f"axis_{d}" in files]
-    _check(metadata, task, gamma, str(path))
+    _check(metadata, task, gamma, str(path), discount_override)
     g = metadata["grid"]
     grid = Grid(tuple(g["low"]), tuple(g["high"]), tuple(g["size"]), tuple(g["periodic"]))
     if tuple(values.shape) != grid.size or len(axes) != grid.ndim:
@@ -649,12 +699,13 @@ def greedy_policy(result: VIResult, task: "str | Path | task_lib.Task", action_s
 
     For an observation (or a batch ``(B, obs_dim)``) it integrates the reduced model from the
     observation's first D entries for every action of a grid (default ``[vi.policy]``), scores each
-    with the event value or ``γ^(Δt/dt) V^M(s')`` exactly like a backup, and returns the best action
+    with the event value or ``γ^(Δt/dt) V^M(s')`` exactly like a backup (with the artifact's own
+    ``discount_per_backup`` where it overrides D6), and returns the best action
     mapped into the env's ``[-1, 1]^2`` (float32, shape ``(2,)`` or ``(B, 2)``).
     """
     full = task_lib.load(task)
     task = full.reduced()
-    _check(result.metadata, task, result.gamma, "<VIResult>")
+    _check(result.metadata, task, result.gamma, "<VIResult>", discount_override=True)
     settings = result.settings
     size = tuple(action_size) if action_size is not None else settings.policy_action_size
     dt = settings.policy_dt if dt is None else float(dt)
@@ -666,7 +717,8 @@ def greedy_policy(result: VIResult, task: "str | Path | task_lib.Task", action_s
     model = models.from_task(task)
     values = np.ascontiguousarray(result.values, dtype=float).ravel()
     shape, strides, periodic = result.grid.kernel_args()
-    discount = result.gamma ** (dt / task.dt)
+    base, unit = discounting(settings, result.gamma, task)
+    discount = base ** (dt / unit)
     dim = result.grid.ndim
 
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -674,7 +726,7 @@ def greedy_policy(result: VIResult, task: "str | Path | task_lib.Task", action_s
         single = o.ndim == 1
         states = o.reshape(-1, o.shape[-1])[:, :dim]
         coords, terminal = _transitions(task, model, result.grid, states, actions, dt, substeps,
-                                        settings.integrator, settings.margin, result.gamma)
+                                        settings.integrator, settings.margin, base, unit)
         q = _kernels.q_values(values, shape, strides, periodic, coords, terminal, discount)
         best = normalised[np.argmax(q, axis=1)]
         return best[0] if single else best
@@ -742,7 +794,9 @@ def run_vi(args: argparse.Namespace) -> int:
                    max_sweeps=getattr(args, "max_sweeps", None))
     out = save(result, out)
     m = result.metadata
-    print(f"vi {task.name}: grid {'x'.join(map(str, result.grid.size))}, {m['mode']}, gamma {m['gamma']}, "
+    discount = (f"discount {m['discount_per_backup']:g} per backup (D6 overridden)" if m.get("discount_override")
+                else f"gamma {m['gamma']}")
+    print(f"vi {task.name}: grid {'x'.join(map(str, result.grid.size))}, {m['mode']}, {discount}, "
           f"Δt {m['vi_dt']} s: {m['sweeps']} sweeps in {m['seconds']:.1f} s, residual {m['residual']:.3g} "
           f"({'converged' if m['converged'] else 'NOT converged'}) -> {out}")
     return 0 if m["converged"] else 1
