@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1
+.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1 ablations
 
 # Paper targets: `make fig2` runs the paper's budget (300K steps x 5 seeds) into results/;
 # QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
@@ -32,6 +32,12 @@ demo: setup
 
 fig2 fig3 fig4 fig5 fig6 fig7 table1: setup
 	$(VENV)/bin/mbb-suite figure $@ $(FIGURE_ARGS)
+
+# The ablation study (baselines/ablations.toml): cells in $(RESULTS)/ablations/, the table and figure in
+# $(RESULTS)/figures/ablations.{csv,md,png}; QUICK=1 runs every item at one seed and 512 steps (results/quick).
+ablations: setup
+	$(VENV)/bin/mbb-suite ablations --results $(RESULTS) $(if $(QUICK),--quick) \
+		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS))
 
 figures: fig2 table1 fig3 fig4 fig5 fig6 fig7
 

@@ -144,6 +144,8 @@ LAZY_COMMANDS = {
               "train PPO/TD3 with or without V^M (one resumable cell)"),
     "eval": ("mbb_suite.experiments.evaluate", "add_eval_parser",
              "evaluate a policy (random, vi-greedy, mpc or a model.zip)"),
+    "ablations": ("mbb_suite.experiments.ablations", "add_ablations_parser",
+                  "the ablation study: which setting causes the MBB effect (trains, then writes its table)"),
     "sweep": ("mbb_suite.experiments.sweep", "add_sweep_parser",
               "run a sweep file (tasks x algos x variants x lambdas x seeds)"),
     "curves": ("mbb_suite.experiments.curves", "add_curves_parser",
@@ -210,7 +212,7 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
 
     _add_lazy(sub, ("vi", "mpc", "fit", "import-reference", "train", "eval"), load)
     preflight.add_preflight_parser(sub)
-    _add_lazy(sub, ("sweep", "curves", "figure", "replay"), load)
+    _add_lazy(sub, ("sweep", "ablations", "curves", "figure", "replay"), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too
         dests = {action.dest for action in command._actions}
         if "task" in dests and "set" not in dests and name != "demo":

@@ -60,6 +60,13 @@ def test_cell_names_carry_the_protocol():
     a = RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "none"}).cell
     b = RunConfig(task="car", protocol="paper", protocol_options={"forced_reset": False}).cell
     assert a.startswith("ppo-baseline-lam1-paper-o") and a != b
+    # options that cannot change an arm do not split its cells: the baseline has no V^M, a frozen V^M
+    # no value loss, and an option at the protocol's own value is no change
+    assert RunConfig(task="car", protocol_options={"vm_source": "reference"}).cell == "ppo-baseline-lam1"
+    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vf_coef": 1.0}).cell == "ppo-vi-fixed-lam1"
+    assert RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "auto"}).cell == "ppo-baseline-lam1-paper"
+    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vm_source": "reference"}).cell.startswith(
+        "ppo-vi-fixed-lam1-fair-o")
 
 
 def test_fair_update_is_sb3s_ppo_update_bit_for_bit():

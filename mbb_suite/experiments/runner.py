@@ -115,7 +115,7 @@ class RunConfig:
     @property
     def cell(self) -> str:
         lam = f"lam{self.lam:g}" if self.algo == "ppo" else "lam-"
-        return f"{self.algo}-{self.variant}-{lam}{protocol_lib.suffix(self.protocol, self.protocol_options)}"
+        return f"{self.algo}-{self.variant}-{lam}{protocol_lib.suffix(self.protocol, self.protocol_options, self.algo, self.variant)}"
 
     @property
     def label(self) -> str:
@@ -159,6 +159,8 @@ def default_vm_path(task: task_lib.Task, variant: str, gamma: float = 0.998) -> 
     user = sorted(user_data_dir().glob(f"vm_{source}_*.pt")) if user_data_dir().is_dir() else []
     for path in user + sorted(data_dir("baselines").glob(f"vm_{source}_*.pt")):   # the user's fits first
         meta = value.read_metadata(path)
+        if meta.get("discount_override"):   # the reference's V^M: only where a protocol or --vm asks for it
+            continue
         if meta.get("value_hash") == task.value_hash and math.isclose(float(meta.get("gamma", -1)), gamma):
             return path
     suffix = "" if math.isclose(gamma, 0.998) else f"_gamma{gamma:g}"
@@ -517,11 +519,11 @@ def _load_vm(cfg: RunConfig, task: task_lib.Task, path: str, gamma: float):
     return value.load(path, task=task, gamma=gamma)
 
 
-def _features(options: dict, task: task_lib.Task, vm) -> tuple[type, dict]:
+def _features(options: dict, task: task_lib.Task, vm, algo: str = "ppo") -> tuple[type, dict]:
     """The policy input of an arm: the fixed task scaling (``normalisation="task"``), else (``per-arm``) the
     V^M network's own input standardisation for an MBB arm with a network V^M, a running mean/std for
     the baseline and for a grid V^M (the reference's ``vi_gd``)."""
-    if options["normalisation"] == "task":
+    if options["normalisation"] == "task" or algo == "td3":   # TD3: the task scaling under every protocol
         return TaskScaledFeatures, {"task": task.source}
     network = getattr(vm, "model", vm)   # value.load wraps an MLPValue
     if network is not None and hasattr(network, "obs_mean"):
@@ -547,7 +549,7 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     vm_path = cell_vm_path(cfg, task, hyper["gamma"])
     if vm_path is not None:
         vm = _load_vm(cfg, task, vm_path, hyper["gamma"])
-    extractor, extractor_kwargs = _features(options, task, vm)
+    extractor, extractor_kwargs = _features(options, task, vm, cfg.algo)
     policy_kwargs.update(features_extractor_class=extractor, features_extractor_kwargs=extractor_kwargs)
     common = dict(seed=cfg.seed, device="cpu", verbose=0)
     if cfg.algo == "ppo":

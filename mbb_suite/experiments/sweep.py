@@ -315,9 +315,15 @@ def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, 
     Every cell is checked before any starts (``UserError``). ``progress``: one line per finished cell
     and the cells' own progress lines. SIGINT/SIGTERM stop the sweep: running cells save a checkpoint
     and stop, queued ones never start, and :class:`SweepInterrupted` (with every status) is raised."""
+    return run_cells(sweep.cells(out), sweep.name, backend, workers, address, progress)
+
+
+def run_cells(cells: list[RunConfig], name: str, backend: str = "local", workers: int | None = None,
+              address: str | None = None, progress: bool = True) -> list[dict]:
+    """Run a list of cells like a sweep (:func:`run_sweep`; ``name`` for its messages)."""
     check_choice("backend", backend, ("local", "inline", "ray"))
     check_int("--workers", workers, 1, optional=True)
-    jobs = [asdict(c) for c in sweep.cells(out)]
+    jobs = [asdict(c) for c in cells]
     workers = workers or os.cpu_count() or 1
     cell_progress = "lines" if progress else "none"
     report = _reporter(len(jobs), progress)
@@ -336,7 +342,7 @@ def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, 
     results = sorted(results, key=lambda r: r["cell"])
     if stopped:
         counts = {s: sum(r["status"] == s for r in results) for s in ("interrupted", "not started")}
-        raise SweepInterrupted(f"sweep {sweep.name} stopped ({stopped}): {counts['interrupted']} running cell(s) "
+        raise SweepInterrupted(f"sweep {name} stopped ({stopped}): {counts['interrupted']} running cell(s) "
                                f"saved a checkpoint and stopped, {counts['not started']} not started; rerun the "
                                f"same command to resume", results)
     return results

@@ -104,9 +104,29 @@ def resolve(protocol: str, options: dict, task) -> dict:
     return resolved
 
 
-def suffix(protocol: str, options: dict) -> str:
-    """The cell-name suffix: '' for ``fair``, ``-paper``, plus ``-o<hash6>`` when options are given."""
+# The options that can change an arm's training (the others are dropped from its cell's identity, so
+# e.g. the baseline of ``vm_source = "reference"`` is the baseline of the protocol itself). TD3 keeps
+# the task's fixed input scaling under every protocol (the reference TD3 had no normaliser).
+RELEVANT = {"ppo": {"normalisation", "kl_stop", "forced_reset", "vf_coef", "vm_source", "policy_loss"},
+            "td3": {"td3_lr", "td3_timeout", "vm_source"}}
+
+
+def effective(protocol: str, options: dict, algo: str = "ppo", variant: str = "baseline") -> dict:
+    """The options that change this arm's training: those relevant to ``algo``/``variant`` (``vm_source``
+    only for MBB arms, ``vf_coef`` not for a frozen V^M) whose value differs from the protocol's own."""
     check(protocol, options)
+    relevant = set(RELEVANT[algo])
+    if variant == "baseline":
+        relevant.discard("vm_source")
+    if variant.endswith("-fixed"):
+        relevant.discard("vf_coef")   # the value loss of a frozen V^M moves nothing
+    return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
+
+
+def suffix(protocol: str, options: dict, algo: str = "ppo", variant: str = "baseline") -> str:
+    """The cell-name suffix: '' for ``fair``, ``-paper``, plus ``-o<hash6>`` of the :func:`effective`
+    options when there are any."""
+    options = effective(protocol, options, algo, variant)
     if not options:
         return "" if protocol == "fair" else f"-{protocol}"
     digest = hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:6]

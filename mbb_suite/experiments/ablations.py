@@ -1,0 +1,404 @@
+"""``mbb-suite ablations`` (``make ablations``): which setting causes the MBB effect?
+
+The study file (``baselines/ablations.toml``) lists *items*: a task variant x protocol x options,
+trained with a baseline and an MBB arm over the study's seeds. Per group (Trap-Goal, car, quadrotor):
+
+* ``start`` -- the v0 task with the ``fair`` protocol;
+* ``add`` -- the start with ONE setting changed (is it sufficient?);
+* ``full`` -- the v1 task with the ``paper`` protocol;
+* ``leave-one-out`` -- the full configuration with one setting undone (is it necessary?).
+
+Reading, per item and arm: the final success rate and return of each seed (the last progress row: the
+last 100 training episodes), their IQM (the mean of the middle half, as rliable) and a 95 % bootstrap
+CI over seeds (2,000 resamples, seeded: the same runs give the same table). The *effect* of an item is
+IQM(MBB) - IQM(baseline) of the success rate, its CI from resampling both arms' seeds; the item
+*matters* when that CI excludes the effect of the item it is compared with (``compare``; default the
+group's start for ``add``, the group's full item with the same lambda for ``leave-one-out``).
+
+Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; finished cells are
+skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
+only reads what has finished (an item with missing seeds says so). ``--quick``: one seed, 512 steps
+in 256-step iterations, into ``RESULTS/ablations/quick`` -- the whole pipeline in a few minutes.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mbb_suite._io import UserError, check_int, write_text
+from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
+
+KINDS = ("start", "add", "full", "leave-one-out")
+QUICK = {"timesteps": 512, "overrides": {"n_steps": 256, "batch_size": 64}}
+BOOTSTRAP = 2000
+
+
+@dataclass(frozen=True)
+class Item:
+    name: str
+    group: str
+    kind: str
+    label: str
+    task: str
+    task_set: tuple[str, ...] = ()
+    protocol: str = "fair"
+    options: dict = field(default_factory=dict)
+    lam: float = 0.95
+    compare: str | None = None     # the item whose effect this one is compared with
+    overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Group:
+    name: str
+    label: str
+    timesteps: int
+    variants: tuple[str, str]      # (baseline, MBB arm)
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    path: Path
+    seeds: tuple[int, ...]
+    eval_every: int
+    ghost_critic: bool
+    groups: dict
+    items: tuple[Item, ...]
+
+    def item(self, name: str) -> Item:
+        for item in self.items:
+            if item.name == name:
+                return item
+        raise UserError(f"{self.path}: no item {name!r} (have {', '.join(i.name for i in self.items)})")
+
+
+def load_study(path: "str | Path") -> Study:
+    """Read and check a study file; a bad field raises ``TaskError`` naming the file and field."""
+    from mbb_suite.experiments.runner import RunConfig
+    from mbb_suite.rl.ppo import VARIANTS
+
+    path = Path(path)
+    r = _Reader(path, read_toml(path, "ablation study"), "")
+    name = r.string("name", path.stem)
+    seeds = r._raw("seeds")
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                          for s in seeds):
+        raise r.error("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
+    lam = r.number("lam", 0.95)
+    eval_every = r.integer("eval_every", 10240, positive=True)
+    ghost = r._raw("ghost_critic", False)
+    if not isinstance(ghost, bool):
+        raise r.error("ghost_critic", f"expected true or false, got {ghost!r}")
+    groups_table = r.sub("groups")
+    groups = {}
+    for key in list(groups_table.table):
+        g = groups_table.sub(key)
+        variants = tuple(g.strings("variants", 2))
+        if variants[0] != "baseline" or variants[1] not in VARIANTS[1:]:
+            raise g.error("variants", f"expected ['baseline', <an MBB variant>], got {list(variants)}")
+        groups[key] = Group(key, g.string("label", key), g.integer("timesteps", positive=True), variants)
+        g.done()
+    raw_items = r._raw("items")
+    if not isinstance(raw_items, list) or not raw_items:
+        raise r.error("items", "expected a non-empty array of [[items]] tables")
+    items = []
+    for k, table in enumerate(raw_items):
+        t = _Reader(path, table, f"items[{k}].")
+        item_name = t.string("name")
+        group = t.string("group")
+        if group not in groups:
+            raise t.error("group", f"unknown group {group!r}, expected one of {sorted(groups)}")
+        kind = t.string("kind")
+        if kind not in KINDS:
+            raise t.error("kind", f"expected one of {list(KINDS)}, got {kind!r}")
+        sets = t._raw("set", [])
+        if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
+            raise t.error("set", f"expected a list of 'key=value' strings, got {sets!r}")
+        for text in sets:
+            try:
+                parse_override(text)
+            except TaskError as exc:
+                raise t.error("set", str(exc)) from None
+        options = t._raw("options", {})
+        overrides = t._raw("overrides", {})
+        if not isinstance(overrides, dict):
+            raise t.error("overrides", f"expected a table of PPO hyper-parameters, got {overrides!r}")
+        item = Item(item_name, group, kind, t.string("label", item_name), t.string("task"), tuple(sets),
+                    t.string("protocol", "fair"), dict(options) if isinstance(options, dict) else options,
+                    t.number("lam", lam), t.string("compare", None) if "compare" in t.table else None,
+                    dict(overrides))
+        t.done()
+        try:
+            RunConfig(task=item.task, task_set=item.task_set, lam=item.lam, protocol=item.protocol,
+                      protocol_options=item.options)
+        except UserError as exc:
+            raise TaskError(f"{path}: items[{k}] ({item_name}): {exc}") from None
+        items.append(item)
+    r.done()
+    names = [i.name for i in items]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise TaskError(f"{path}: field 'items': item name {dupes[0]!r} is used twice")
+    study = Study(name, path, tuple(seeds), eval_every, ghost, groups, tuple(items))
+    for item in items:
+        target = compared_with(study, item)
+        if item.compare is not None and target is None:
+            raise TaskError(f"{path}: item {item.name}: field 'compare': no item {item.compare!r}")
+        if item.kind in ("add", "leave-one-out") and target is None:
+            raise TaskError(f"{path}: item {item.name} ({item.kind}) has nothing to compare with: its group "
+                            f"{item.group!r} needs a {'start' if item.kind == 'add' else 'full'} item "
+                            f"(with lam {item.lam:g}), or set 'compare'")
+    return study
+
+
+def compared_with(study: Study, item: Item) -> Item | None:
+    """The item whose effect ``item``'s is compared with (None for start and full items)."""
+    if item.compare is not None:
+        return next((i for i in study.items if i.name == item.compare), None)
+    kind = {"add": "start", "leave-one-out": "full"}.get(item.kind)
+    if kind is None:
+        return None
+    matches = [i for i in study.items if i.group == item.group and i.kind == kind
+               and (kind == "start" or math.isclose(i.lam, item.lam))]
+    return matches[0] if matches else None
+
+
+def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
+          seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
+    """``{item name: {variant: [RunConfig per seed]}}`` of the study (``only``: these items)."""
+    from mbb_suite.experiments.runner import RunConfig
+
+    out = str(Path(results) / "ablations" / ("quick" if quick else "runs"))
+    chosen = [study.item(n) for n in only] if only else list(study.items)
+    table = {}
+    for item in chosen:
+        group = study.groups[item.group]
+        steps = QUICK["timesteps"] if quick else (timesteps or group.timesteps)
+        overrides = {**item.overrides, **(QUICK["overrides"] if quick else {})}
+        chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
+        table[item.name] = {
+            variant: [RunConfig(task=item.task, task_set=item.task_set, variant=variant, lam=item.lam, seed=seed,
+                                timesteps=steps, out=out, eval_every=study.eval_every, eval_episodes=1,
+                                ghost_critic=study.ghost_critic, protocol=item.protocol,
+                                protocol_options=dict(item.options), overrides=dict(overrides))
+                      for seed in chosen_seeds]
+            for variant in group.variants}
+    return table
+
+
+def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: int | None = None,
+        seeds=None, only=None, workers: int | None = None, progress: bool = True) -> list[dict]:
+    """Train every cell of the study not finished yet (shared cells once), as a sweep."""
+    from mbb_suite.experiments.sweep import run_cells
+
+    unique = {}
+    for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
+        for configs in per_variant.values():
+            for cfg in configs:
+                unique.setdefault(str(cfg.run_dir()), cfg)
+    backend = "inline" if workers == 1 else "local"
+    return run_cells(list(unique.values()), study.name, backend, workers, progress=progress)
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle half (``scipy.stats.trim_mean(x, 0.25)``)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, dtype=float), 0.25))
+
+
+def bootstrap_ci(values: np.ndarray, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return (math.nan, math.nan)
+    stats = [iqm(rng.choice(values, len(values))) for _ in range(n)]
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
+    """95 % CI of IQM(mbb) - IQM(base), each arm's seeds resampled on their own (stratified by arm)."""
+    if len(mbb) < 2 or len(base) < 2:
+        return (math.nan, math.nan)
+    stats = [iqm(rng.choice(mbb, len(mbb))) - iqm(rng.choice(base, len(base))) for _ in range(n)]
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, int]:
+    """Final (success, return) of the finished seeds, and how many seeds were asked for."""
+    from mbb_suite.experiments.curves import read_progress
+
+    success, returns = [], []
+    for cfg in cfgs:
+        run_dir = cfg.run_dir()
+        if not (run_dir / "DONE").exists():
+            continue
+        rows = read_progress(run_dir / "progress.csv")
+        success.append(float(rows[-1]["success_rate"]))
+        returns.append(float(rows[-1]["mean_return"]))
+    return np.array(success), np.array(returns), len(cfgs)
+
+
+FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
+          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "effect", "effect_lo", "effect_hi",
+          "matters"]
+
+
+def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None) -> list[dict]:
+    """The study's table (one row per item and arm, the effect on the MBB arm's row), written to
+    ``RESULTS/figures/ablations[_quick].{csv,md,png}``; returns the rows."""
+    table = cells(study, results, quick, timesteps, seeds, only)
+    rng = np.random.default_rng(0)
+    rows, effects = [], {}
+    for item in study.items:
+        if item.name not in table:
+            continue
+        base_variant, mbb_variant = study.groups[item.group].variants
+        arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
+        (s_base, _, _), (s_mbb, _, _) = arms[base_variant], arms[mbb_variant]
+        effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
+        lo, hi = effect_ci(s_mbb, s_base, rng)
+        effects[item.name] = (effect, lo, hi)
+        for variant in (base_variant, mbb_variant):
+            success, returns, asked = arms[variant]
+            row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
+                   "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
+                   "arm": variant, "seeds": len(success), "of": asked,
+                   "success_per_seed": " ".join(f"{v:.2f}" for v in success),
+                   "success_iqm": iqm(success) if len(success) else math.nan,
+                   "return_iqm": iqm(returns) if len(returns) else math.nan}
+            row["success_lo"], row["success_hi"] = bootstrap_ci(success, rng)
+            row["return_lo"], row["return_hi"] = bootstrap_ci(returns, rng)
+            if variant == mbb_variant:
+                row.update(effect=effect, effect_lo=lo, effect_hi=hi)
+            rows.append(row)
+    for row in rows:   # "matters": the effect's CI excludes the compared item's effect
+        if "effect" not in row or not row["compare"] or row["compare"] not in effects:
+            continue
+        reference = effects[row["compare"]][0]
+        if math.isnan(row["effect_lo"]) or math.isnan(reference):
+            row["matters"] = "?"
+        else:
+            row["matters"] = "yes" if not row["effect_lo"] <= reference <= row["effect_hi"] else "no"
+    figures = Path(results) / "figures"
+    stem = "ablations_quick" if quick else "ablations"
+    _write_csv(figures / f"{stem}.csv", rows)
+    write_text(figures / f"{stem}.md", markdown(study, rows))
+    plot(study, rows, figures / f"{stem}.png")
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text(path, buffer.getvalue())
+
+
+def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
+    if math.isnan(value):
+        return "—"
+    if math.isnan(lo):
+        return f"{value:.{digits}f}"
+    return f"{value:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def markdown(study: Study, rows: list[dict]) -> str:
+    """One table per group: item, arm rows with IQM success and return, the effect and whether it matters."""
+    lines = [f"# Ablation study `{study.name}`", "",
+             "IQM over seeds of the final success rate and return (last 100 training episodes) with 95 % "
+             "bootstrap CIs; effect = IQM success (MBB) - IQM success (baseline); *matters*: its CI excludes "
+             "the compared item's effect.", ""]
+    for group in study.groups.values():
+        group_rows = [r for r in rows if r["group"] == group.name]
+        if not group_rows:
+            continue
+        lines += [f"## {group.label}", "", "| item | change | arm | seeds | success per seed | IQM success | "
+                  "IQM return | effect | vs | matters |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in group_rows:
+            effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
+            lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']} | "
+                         f"{r['success_per_seed'] or '—'} | {_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
+                         f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {effect} | "
+                         f"{r['compare'] if 'effect' in r else ''} | {r.get('matters', '')} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(study: Study, rows: list[dict], out: Path) -> Path:
+    """The effect of every item with its CI, one panel per group; the dashed line is the group's start."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mbb_suite.experiments.figures import save_figure
+
+    effect_rows = [r for r in rows if "effect" in r]
+    groups = [g for g in study.groups.values() if any(r["group"] == g.name for r in effect_rows)]
+    fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(5.5 * max(1, len(groups)), 0.45 * max(
+        [sum(r["group"] == g.name for r in effect_rows) for g in groups] + [4]) + 1.2), squeeze=False)
+    colours = {"start": "#7f7f7f", "add": "#1f77b4", "full": "#2ca02c", "leave-one-out": "#d62728"}
+    for ax, group in zip(axes[0], groups):
+        mine = [r for r in effect_rows if r["group"] == group.name]
+        y = np.arange(len(mine))[::-1]
+        for yi, r in zip(y, mine):
+            lo, hi = r["effect_lo"], r["effect_hi"]
+            if not math.isnan(lo):
+                ax.plot([lo, hi], [yi, yi], color=colours[r["kind"]], lw=2)
+            ax.plot([r["effect"]], [yi], "o", color=colours[r["kind"]])
+        start = next((r for r in mine if r["kind"] == "start"), None)
+        if start is not None and not math.isnan(start["effect"]):
+            ax.axvline(start["effect"], color="#7f7f7f", ls="--", lw=1)
+        ax.axvline(0.0, color="black", lw=0.5)
+        ax.set_yticks(y, [f"{r['item']}  {r['label']}" for r in mine], fontsize=8)
+        ax.set_xlim(-1.05, 1.05)
+        ax.set_xlabel("effect on final success: IQM(MBB) - IQM(baseline)")
+        ax.set_title(f"{group.label} ({group.variants[1]} vs baseline)")
+    return save_figure(fig, out)
+
+
+def add_ablations_parser(subparsers) -> None:
+    p = subparsers.add_parser("ablations", help="the ablation study: which setting causes the MBB effect "
+                              "(trains its cells, then writes the table and figure)")
+    p.add_argument("--study", default=None, help="study file (default: baselines/ablations.toml)")
+    p.add_argument("--results", default="results", help="results root (cells in RESULTS/ablations/runs)")
+    p.add_argument("--quick", action="store_true", help="one seed, 512 steps: the pipeline in minutes")
+    p.add_argument("--items", default=None, help="comma-separated item names (default: every item)")
+    p.add_argument("--timesteps", type=int, help="override every group's budget")
+    p.add_argument("--seeds", type=int, help="the first N seeds of the study")
+    p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
+    p.add_argument("--report", action="store_true", help="only write the table from the finished cells")
+    p.set_defaults(func=_run_ablations)
+
+
+def _run_ablations(args) -> int:
+    from mbb_suite.paths import data_dir
+
+    study = load_study(args.study or data_dir("baselines") / "ablations.toml")
+    check_int("--timesteps", args.timesteps, 1, optional=True)
+    check_int("--seeds", args.seeds, 1, optional=True)
+    seeds = study.seeds[:args.seeds] if args.seeds else None
+    only = tuple(s.strip() for s in args.items.split(",") if s.strip()) if args.items else None
+    for name in only or ():
+        study.item(name)
+    if not args.report:
+        statuses = run(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
+                       workers=args.workers)
+        failed = [s for s in statuses if s["status"] == "failed"]
+        for s in failed:
+            print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")
+    rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only)
+    stem = "ablations_quick" if args.quick else "ablations"
+    print(f"wrote {Path(args.results) / 'figures' / stem}.csv/.md/.png ({len(rows)} rows)")
+    return 0

@@ -1,0 +1,126 @@
+"""The ablation study: its file, its cells, its statistics and the whole pipeline at the quick budget."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from mbb_suite import cli
+from mbb_suite.experiments import ablations
+from mbb_suite.paths import data_dir
+from mbb_suite.task import TaskError
+
+STUDY = data_dir("baselines") / "ablations.toml"
+
+SMALL = """
+name = "small"
+seeds = [0, 1, 2, 3, 4]
+[groups.car]
+timesteps = 1024
+variants = ["baseline", "vi-fixed"]
+[[items]]
+name = "S"
+group = "car"
+kind = "start"
+task = "car_v0"
+[[items]]
+name = "A"
+group = "car"
+kind = "add"
+task = "car_v0"
+set = ["action.low=[-0.8, -2.0]"]
+[[items]]
+name = "B"
+group = "car"
+kind = "add"
+task = "car_v0"
+set = ["action.low=[-0.9, -2.0]"]
+"""
+
+
+def test_the_shipped_study_reads_and_shares_cells(tmp_path):
+    study = ablations.load_study(STUDY)
+    groups = {i.group for i in study.items}
+    assert groups == {"trap_goal", "car", "quadrotor"}
+    for item in study.items:
+        if item.kind in ("add", "leave-one-out"):
+            assert ablations.compared_with(study, item) is not None
+    table = ablations.cells(study, tmp_path)
+    assert all(len(cfgs) == 5 for per in table.values() for cfgs in per.values())
+    # the baseline of "- the reference's V^M" is the full item's baseline: one cell, trained once
+    assert table["C-vm"]["baseline"][0].run_dir() == table["Cfull"]["baseline"][0].run_dir()
+    assert table["C-vm"]["vi-fixed"][0].run_dir() != table["Cfull"]["vi-fixed"][0].run_dir()
+    assert table["T1"]["baseline"][0].timesteps == 102400 and table["C1"]["baseline"][0].timesteps == 300000
+
+
+def test_bad_study_files_name_the_field(tmp_path):
+    cases = [
+        (SMALL.replace('kind = "start"', 'kind = "begin"'), "items[0].kind"),
+        (SMALL.replace('group = "car"\nkind = "start"', 'group = "cars"\nkind = "start"'), "items[0].group"),
+        (SMALL.replace('name = "B"', 'name = "A"'), "used twice"),
+        (SMALL.replace('kind = "start"', 'kind = "add"'), "nothing to compare with"),
+        (SMALL.replace('task = "car_v0"\n[[items]]\nname = "A"', 'task = "car_v0"\nprotocol = "papr"\n[[items]]\nname = "A"'),
+         "unknown protocol"),
+        (SMALL.replace('seeds = [0, 1, 2, 3, 4]', 'seeds = []'), "seeds"),
+        (SMALL.replace('variants = ["baseline", "vi-fixed"]', 'variants = ["vi-fixed", "baseline"]'), "variants"),
+    ]
+    for text, word in cases:
+        path = tmp_path / "study.toml"
+        path.write_text(text)
+        with pytest.raises(TaskError, match=word.replace("[", r"\[").replace("]", r"\]")):
+            ablations.load_study(path)
+
+
+def test_iqm_and_bootstrap():
+    assert ablations.iqm([0.0, 1.0, 2.0, 3.0, 100.0]) == pytest.approx(2.0)   # the middle three
+    rng = np.random.default_rng(0)
+    lo, hi = ablations.bootstrap_ci(np.array([0.1, 0.2, 0.3, 0.4, 0.5]), rng)
+    assert 0.1 <= lo < 0.3 < hi <= 0.5
+    lo, hi = ablations.effect_ci(np.full(5, 0.9), np.full(5, 0.1), rng)
+    assert lo == pytest.approx(0.8) and hi == pytest.approx(0.8)
+    assert all(math.isnan(v) for v in ablations.bootstrap_ci(np.array([0.5]), rng))
+
+
+def _fake_cell(cfg, success):
+    run_dir = cfg.run_dir()
+    run_dir.mkdir(parents=True)
+    with (run_dir / "progress.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, ["timesteps", "episodes", "mean_return", "success_rate"])
+        writer.writeheader()
+        writer.writerow({"timesteps": 1024, "episodes": 3, "mean_return": 1000 * success - 400, "success_rate": success})
+    (run_dir / "DONE").write_text("1024\n")
+
+
+def test_report_reads_finished_cells_and_says_what_matters(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text(SMALL)
+    study = ablations.load_study(path)
+    table = ablations.cells(study, tmp_path)
+    finals = {("S", "baseline"): [0.0] * 5, ("S", "vi-fixed"): [0.0, 0.0, 0.1, 0.0, 0.0],
+              ("A", "baseline"): [0.0] * 5, ("A", "vi-fixed"): [0.9, 0.8, 0.95, 0.7, 0.85],
+              ("B", "baseline"): [0.0, 0.1, 0.0, 0.0, 0.0], ("B", "vi-fixed"): [0.0, 0.1, 0.0, 0.0]}   # a seed missing
+    for (item, arm), values in finals.items():
+        for cfg, value in zip(table[item][arm], values):
+            _fake_cell(cfg, value)
+    rows = {(r["item"], r["arm"]): r for r in ablations.report(study, tmp_path)}
+    assert rows[("A", "vi-fixed")]["effect"] == pytest.approx(0.85)           # IQM 0.85 - 0
+    assert rows[("A", "vi-fixed")]["matters"] == "yes" and rows[("A", "vi-fixed")]["compare"] == "S"
+    assert rows[("B", "vi-fixed")]["matters"] == "no"
+    assert rows[("B", "vi-fixed")]["seeds"] == 4 and rows[("B", "vi-fixed")]["of"] == 5
+    text = (tmp_path / "figures" / "ablations.md").read_text()
+    assert "| A |" in text and "4/5" in text
+    assert (tmp_path / "figures" / "ablations.png").stat().st_size > 0
+    with (tmp_path / "figures" / "ablations.csv").open() as fh:
+        assert len(list(csv.DictReader(fh))) == 6
+
+
+def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
+    assert cli.main(["ablations", "--quick", "--results", str(tmp_path), "--workers", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "failed" not in out
+    study = ablations.load_study(STUDY)
+    with (tmp_path / "figures" / "ablations_quick.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["item"] for r in rows} == {i.name for i in study.items}
+    assert all(r["seeds"] == "1" for r in rows)
