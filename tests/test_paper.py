@@ -199,7 +199,7 @@ def test_make_targets_call_the_figure_command(name, tmp_path):
 def test_budget_label_counts_the_seeds_a_target_used():
     from mbb_suite.experiments.paper import Budget
 
-    assert Budget().label_for(1) == "budget: 300K steps (paper) x 1 seed"      # fig6: one run, as in the paper
-    assert Budget(timesteps=307200).label_for(5) == "budget: 307K steps x 5 seeds"
-    assert Budget(seeds=3).label_for(5) == "budget: 300K steps (paper) x 3 seeds"
+    assert Budget().label_for(1) == "budget: 300K steps (paper) x 1 seed; v1 tasks, paper protocol"   # fig6: one run, as in the paper
+    assert Budget(timesteps=307200).label_for(5) == "budget: 307K steps x 5 seeds; v1 tasks, paper protocol"
+    assert Budget(seeds=3, protocol="fair", v0=True).label_for(5) == "budget: 300K steps (paper) x 3 seeds; v0 tasks, fair protocol"
     assert Budget(quick=True).label_for(1).startswith("QUICK")

@@ -55,12 +55,16 @@ class Budget:
     timesteps: int | None = None
     seeds: int | None = None
     quick: bool = False
+    protocol: str = "paper"      # the training machinery (mbb_suite.rl.protocol): the reference's by default
+    v0: bool = False             # the v0 tasks (car_v0, ...) instead of the v1 ones
 
     def __post_init__(self) -> None:
-        from mbb_suite._io import check_int
+        from mbb_suite._io import check_choice, check_int
+        from mbb_suite.rl.protocol import PROTOCOLS
 
         check_int("--timesteps", self.timesteps, 1, optional=True)
         check_int("--seeds", self.seeds, 1, optional=True)
+        check_choice("--protocol", self.protocol, tuple(PROTOCOLS))
 
     @property
     def label(self) -> str:
@@ -69,16 +73,19 @@ class Budget:
     def label_for(self, seeds_run: int | None) -> str:
         """The budget in words; ``seeds_run`` (the seeds a target actually used) replaces the default
         count, which is the sweep files' (5 for the paper's curves, 1 for fig6)."""
+        setting = f"{'v0' if self.v0 else 'v1'} tasks, {self.protocol} protocol"
         if self.quick:
-            return "QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result"
+            return f"QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result; {setting}"
         steps = f"{self.timesteps // 1000}K steps" if self.timesteps else "300K steps (paper)"
         n = self.seeds or seeds_run
         seeds = f"{n} seed{'' if n == 1 else 's'}" if n else "the sweep files' seeds (paper)"
-        return f"budget: {steps} x {seeds}"
+        return f"budget: {steps} x {seeds}; {setting}"
 
     def apply(self, sweep):
-        """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters)."""
-        changes = {}
+        """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol, v0 tasks)."""
+        changes = {"protocol": self.protocol}
+        if self.v0:
+            changes["tasks"] = tuple(f"{t}_v0" if isinstance(t, str) else t for t in sweep.tasks)
         if self.quick:
             ppo = "ppo" in sweep.algos
             changes.update(timesteps=512 if ppo else 2000, seeds=(0,), eval_every=256 if ppo else 1000,
@@ -117,8 +124,11 @@ def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = N
 
 
 def _cell_dir(sweep, task: str, algo: str, variant: str, lam: float) -> Path:
+    from mbb_suite.rl.protocol import suffix
+
     lam_tag = f"lam{lam:g}" if algo == "ppo" else "lam-"
-    return Path(sweep.out) / task / f"{algo}-{variant}-{lam_tag}"
+    tag = suffix(sweep.protocol, sweep.protocol_options, algo, variant)
+    return Path(sweep.out) / task / f"{algo}-{variant}-{lam_tag}{tag}"
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> Path:
@@ -608,6 +618,8 @@ def add_figure_parser(subparsers) -> None:
     p.add_argument("--timesteps", type=int, help="steps per run (default: the paper's 300K)")
     p.add_argument("--seeds", type=int, help="seeds per cell (default: the paper's 5)")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores; 1 runs them in this process)")
+    p.add_argument("--protocol", default="paper", help="training machinery: paper (the reference's, default) | fair")
+    p.add_argument("--v0", action="store_true", help="the v0 tasks (car_v0, quadrotor_v0, trap_goal_v0)")
     p.set_defaults(func=_run_figure)
 
 
@@ -615,7 +627,7 @@ def _run_figure(args) -> int:
     from mbb_suite._io import check_int
 
     check_int("--workers", args.workers, 1, optional=True)
-    budget = Budget(args.timesteps, args.seeds, args.quick)
+    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0)
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         png = make_target(name, args.results, budget, args.workers)

@@ -494,19 +494,17 @@ def protocol_options(cfg: RunConfig, task: task_lib.Task) -> dict:
 
 
 def cell_vm_path(cfg: RunConfig, task: task_lib.Task, gamma: float) -> "str | None":
-    """The V^M artifact of a cell: ``--vm``, else the reference V^M when the protocol asks for it (and
-    one was recovered for the task), else the suite's (:func:`default_vm_path`); None for a baseline."""
+    """The V^M artifact of a cell: ``--vm``, else the reference V^M when the protocol asks for it and one
+    was recovered for the task and source (:func:`mbb_suite.rl.protocol.reference_vm`: the car's VI
+    network), else the suite's (:func:`default_vm_path`; config.json records which); None for a baseline."""
     if cfg.variant == "baseline":
         return None
     if cfg.vm:
         return cfg.vm
     if protocol_options(cfg, task)["vm_source"] == "reference":
-        source = cfg.variant.split("-")[0]
-        path = data_dir("baselines") / f"vm_{source}_{protocol_lib.family(task)}_reference.pt"
-        if not path.exists():
-            raise UserError(f"protocol option vm_source='reference': no reference {source.upper()} V^M for "
-                            f"{task.name} ({path} is missing); use vm_source='suite' or --vm")
-        return str(path)
+        path = protocol_lib.reference_vm(task, cfg.variant, cfg.algo)
+        if path is not None:
+            return str(data_dir("baselines") / path)
     return str(default_vm_path(task, cfg.variant, gamma))
 
 
@@ -515,7 +513,8 @@ def _load_vm(cfg: RunConfig, task: task_lib.Task, path: str, gamma: float):
     reference's) only where the cell asked for it (the protocol's reference V^M, or ``--vm``)."""
     allowed = bool(cfg.vm) or protocol_options(cfg, task)["vm_source"] == "reference"
     if value.read_metadata(path).get("discount_override") and allowed:
-        return value.load(path, task=task, gamma=gamma, discount_override=True)
+        # its discount is per backup, not the RL gamma: used as it is at any gamma, as the reference did
+        return value.load(path, task=task, discount_override=True)
     return value.load(path, task=task, gamma=gamma)
 
 

@@ -19,9 +19,10 @@ option              ``fair`` (default)         ``paper`` (the reference code)
                                                cut episode is bootstrapped with V(s_cut)), its step counter
                                                carried over into the new episode
 ``vf_coef``         0.5 (SB3)                  1.0
-``vm_source``       ``suite``: our V^M (D6)    ``reference``: the car's V^M is the network the paper's runs
+``vm_source``       ``suite``: our V^M (D6)    ``reference``: the car's VI V^M is the network the paper's runs
                                                loaded (``baselines/vm_vi_car_reference.pt``, 0.93 per 0.6 s
-                                               backup); tasks without a recovered reference V^M keep ours
+                                               backup); arms without a recovered reference V^M (the car's
+                                               MPC V^M, the quadrotor tasks) keep ours
 ``policy_loss``     ``clip`` (PPO)             ``clip``; ``pg`` is the reference's A2C (no ratio, no clipping:
                                                loss = -mean(A log pi(a|s))), for its Trap-Goal tuning
 ``td3_lr``          1e-3 (Table II)            3e-4 (the code)
@@ -49,7 +50,11 @@ PROTOCOLS = {"fair": FAIR, "paper": PAPER}
 CHOICES = {"normalisation": ("task", "per-arm"), "vm_source": ("suite", "reference"),
            "policy_loss": ("clip", "pg"), "td3_timeout": ("terminal", "truncation")}
 KL_STOP = {"car": 0.5, "quadrotor": 0.015, "trap_goal": 0.05}   # the reference's thresholds per task family
-REFERENCE_VM = {"car": "vm_vi_car_reference.pt"}   # the recovered reference V^M artifacts, by task family
+# The recovered reference V^M artifacts (in baselines/), by task family and V^M source. The car's MPC
+# network was recovered without its input standardisation, the quadrotor's V^M not at all: those arms
+# use the suite's V^M under every protocol.
+# PPO loaded the network, TD3 the raw grid (the reference's TD3.py).
+REFERENCE_VM = {("car", "vi", "ppo"): "vm_vi_car_reference.pt", ("car", "vi", "td3"): "vi_car_reference.npz"}
 
 
 def check(protocol: str, options: dict) -> None:
@@ -97,7 +102,7 @@ def resolve(protocol: str, options: dict, task) -> dict:
         resolved["kl_stop"] = None
     else:
         resolved["kl_stop"] = float(resolved["kl_stop"])
-    if resolved["vm_source"] == "reference" and kin not in REFERENCE_VM:
+    if resolved["vm_source"] == "reference" and not any(k[0] == kin for k in REFERENCE_VM):
         resolved["vm_source"] = "suite"   # no reference V^M was recovered for this task
     for key in ("vf_coef", "td3_lr"):
         resolved[key] = float(resolved[key])
@@ -121,6 +126,12 @@ def effective(protocol: str, options: dict, algo: str = "ppo", variant: str = "b
     if variant.endswith("-fixed"):
         relevant.discard("vf_coef")   # the value loss of a frozen V^M moves nothing
     return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
+
+
+def reference_vm(task, variant: str, algo: str = "ppo") -> "str | None":
+    """The file name of the reference V^M for ``task``, an MBB ``variant`` and ``algo`` (None if none was
+    recovered)."""
+    return REFERENCE_VM.get((family(task), variant.split("-")[0], algo))
 
 
 def suffix(protocol: str, options: dict, algo: str = "ppo", variant: str = "baseline") -> str:
