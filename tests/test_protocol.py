@@ -223,7 +223,7 @@ def test_config_json_records_the_resolved_protocol(tmp_path):
     cfg = RunConfig(task="car", variant="baseline", timesteps=128, out=str(tmp_path), protocol="paper",
                     protocol_options={"vm_source": "suite"}, overrides=SMALL, eval_every=128, eval_episodes=1)
     run_dir = runner.train(cfg, progress="none")
-    assert run_dir.parent.name.startswith("ppo-baseline-lam1-paper-o")
+    assert run_dir.parent.name == "ppo-baseline-lam1-paper"   # vm_source cannot change a baseline
     config = json.loads((run_dir / "config.json").read_text())
     assert config["protocol"]["name"] == "paper" and config["protocol"]["options"] == {"vm_source": "suite"}
     assert config["protocol"]["resolved"]["kl_stop"] == 0.5 and config["protocol"]["resolved"]["forced_reset"]
