@@ -229,11 +229,11 @@ def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: in
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
-def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, int]:
-    """Final (success, return) of the finished seeds, and how many seeds were asked for."""
+def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Final (success, return, trap rate) of the finished seeds, and how many seeds were asked for."""
     from mbb_suite.experiments.curves import read_progress
 
-    success, returns = [], []
+    success, returns, trap = [], [], []
     for cfg in cfgs:
         run_dir = cfg.run_dir()
         if not (run_dir / "DONE").exists():
@@ -241,12 +241,13 @@ def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, int]:
         rows = read_progress(run_dir / "progress.csv")
         success.append(float(rows[-1]["success_rate"]))
         returns.append(float(rows[-1]["mean_return"]))
-    return np.array(success), np.array(returns), len(cfgs)
+        trap.append(float(rows[-1].get("trap_rate") or 0.0))
+    return np.array(success), np.array(returns), np.array(trap), len(cfgs)
 
 
 FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
-          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "effect", "effect_lo", "effect_hi",
-          "matters"]
+          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "effect", "effect_lo",
+          "effect_hi", "matters"]
 
 
 def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None) -> list[dict]:
@@ -260,16 +261,17 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             continue
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
-        (s_base, _, _), (s_mbb, _, _) = arms[base_variant], arms[mbb_variant]
+        s_base, s_mbb = arms[base_variant][0], arms[mbb_variant][0]
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
         lo, hi = effect_ci(s_mbb, s_base, rng)
         effects[item.name] = (effect, lo, hi)
         for variant in (base_variant, mbb_variant):
-            success, returns, asked = arms[variant]
+            success, returns, trap, asked = arms[variant]
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
                    "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
                    "arm": variant, "seeds": len(success), "of": asked,
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
+                   "trap_per_seed": " ".join(f"{v:.2f}" for v in trap),
                    "success_iqm": iqm(success) if len(success) else math.nan,
                    "return_iqm": iqm(returns) if len(returns) else math.nan}
             row["success_lo"], row["success_hi"] = bootstrap_ci(success, rng)
@@ -323,12 +325,15 @@ def markdown(study: Study, rows: list[dict]) -> str:
         group_rows = [r for r in rows if r["group"] == group.name]
         if not group_rows:
             continue
-        lines += [f"## {group.label}", "", "| item | change | arm | seeds | success per seed | IQM success | "
-                  "IQM return | effect | vs | matters |", "|---|---|---|---|---|---|---|---|---|---|"]
+        trap = any(float(v) > 0 for r in group_rows for v in r["trap_per_seed"].split())
+        lines += [f"## {group.label}", "", "| item | change | arm | seeds | success per seed | "
+                  + ("trap per seed | " if trap else "") + "IQM success | IQM return | effect | vs | matters |",
+                  "|---|---|---|---|---|" + ("---|" if trap else "") + "---|---|---|---|---|"]
         for r in group_rows:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
+            traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']} | "
-                         f"{r['success_per_seed'] or '—'} | {_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
+                         f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
                          f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {effect} | "
                          f"{r['compare'] if 'effect' in r else ''} | {r.get('matters', '')} |")
         lines.append("")
