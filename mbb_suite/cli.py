@@ -89,14 +89,17 @@ def _cmd_scene(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    """The main job at a small budget: PPO baseline vs VI-fixed on the car, trained side by side, with
-    their learning curve, Rerun recordings of training and of the trained MBB policy, a picture of
-    every task and an episode of the greedy policy on the shipped VI solution."""
+    """The main job at a small budget: PPO baseline vs VI-fixed on Car-v1, trained side by side, with
+    their learning curve and final success, Rerun recordings of training and of the trained MBB
+    policy, a picture of every task (Trap-Goal too) and an episode of the greedy policy on the shipped
+    VI solution. VI-fixed uses the reference's car V^M (its raw grid, ``vm_source=reference-grid``);
+    both arms the ``fair`` machinery."""
     check_int("--timesteps", args.timesteps, 1)
     check_number("--lam", args.lam, 0.0, 1.0)
     check_int("--seed", args.seed, 0, 2**32 - 1)
     from mbb_suite.experiments import curves
-    from mbb_suite.experiments.sweep import Sweep, run_sweep
+    from mbb_suite.experiments.runner import RunConfig
+    from mbb_suite.experiments.sweep import run_cells
     from mbb_suite.viz import rerun as viz
     from mbb_suite.viz.training import replay_run
 
@@ -106,24 +109,27 @@ def _cmd_demo(args) -> int:
     greedy = viz.record_episodes("car", "vi-greedy", episodes=1, out=out / "car_vi_greedy.rrd", seed=args.seed)
     print(f"car VI-greedy episode: {greedy['events'][0]} after {greedy['steps'][0]} steps -> {greedy['path']}")
 
-    task = args.task
-    sweep = Sweep(name="demo", path=out, tasks=(task,), algos=("ppo",), variants=("baseline", "vi-fixed"),
-                  lams=(args.lam,), seeds=(args.seed,), timesteps=args.timesteps, out=str(out / "results"),
-                  eval_every=max(1024, args.timesteps // 5), eval_episodes=2,
-                  replay_every=max(1, args.timesteps // 1024 // 4), replay_episodes=1)
-    print(f"training PPO baseline and vi-fixed (lambda {args.lam:g}) on {task} for {args.timesteps} steps each ...")
-    for status in run_sweep(sweep, workers=2):
+    task, options = args.task, {"vm_source": args.vm_source}
+    cells = [RunConfig(task=task, variant=variant, lam=args.lam, seed=args.seed, timesteps=args.timesteps,
+                       out=str(out / "results"), eval_every=max(1024, args.timesteps // 5), eval_episodes=2,
+                       replay_every=max(1, args.timesteps // 1024 // 4), replay_episodes=1,
+                       protocol_options=options)
+             for variant in ("baseline", "vi-fixed")]
+    print(f"training PPO baseline and vi-fixed (lambda {args.lam:g}, V^M: {args.vm_source}) on {task} for "
+          f"{args.timesteps} steps each ...")
+    for status in run_cells(cells, "demo", workers=2):
         if status["status"] == "failed":
             print(f"error: {status['cell']}: {status['error']}")
             return 1
-    cells = {v: out / "results" / task / f"ppo-{v}-lam{args.lam:g}" for v in sweep.variants}
-    curve = curves.plot_cells(cells, out / f"{task}_curve.png", title=f"{task}, λ = {args.lam:g}, {args.timesteps} "
-                                                                      f"steps, seed {args.seed}")
-    replay = replay_run(cells["vi-fixed"] / f"seed{args.seed}", episodes=2, seed=args.seed,
+    dirs = {c.variant: c.run_dir().parent for c in cells}
+    curve = curves.plot_cells(dirs, out / f"{task}_curve.png", title=f"{task}, λ = {args.lam:g}, {args.timesteps} "
+                                                                     f"steps, seed {args.seed}")
+    replay = replay_run(dirs["vi-fixed"] / f"seed{args.seed}", episodes=2, seed=args.seed,
                         out=out / f"{task}_vi-fixed.rrd")
-    for variant, cell in cells.items():
+    for variant, cell in dirs.items():
         _, returns, _ = curves.load_cell(cell)
-        print(f"{variant:9s} average return of the last 100 episodes: {returns[0, -1]:+.0f}   "
+        _, success, _ = curves.load_cell(cell, "success_rate")
+        print(f"{variant:9s} last 100 episodes: average return {returns[0, -1]:+.0f}, success {success[0, -1]:.0%}   "
               f"training recording: {cell / f'seed{args.seed}' / 'replay.rrd'}")
     print(f"learning curve  {curve}  (numbers: {curve.with_suffix('.csv')})")
     print(f"trained vi-fixed policy: {', '.join(replay['events'])} -> {replay['path']}  (open: rerun {replay['path']})")
@@ -199,13 +205,15 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     p.add_argument("--out")
     p.set_defaults(func=_cmd_scene)
 
-    p = sub.add_parser("demo", help="train PPO baseline vs VI-fixed on the car (small budget), plot, record")
+    p = sub.add_parser("demo", help="train PPO baseline vs VI-fixed on Car-v1 (60K steps each), plot, record")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--timesteps", type=int, default=30720, help="steps per arm (default 30 iterations)")
+    p.add_argument("--timesteps", type=int, default=61440, help="steps per arm (default 60 iterations)")
     p.add_argument("--lam", type=float, default=0.95, help="GAE lambda of both arms")
     p.add_argument("--task", default="car", choices=["car", "quadrotor", "trap_goal", "car_v0", "quadrotor_v0", "trap_goal_v0"],
-                   help="task of the training comparison (trap_goal_v0 shows VI-fixed learning faster in ~1 min)")
+                   help="task of the training comparison")
+    p.add_argument("--vm-source", default="reference-grid", choices=["reference-grid", "reference", "suite"],
+                   help="VI-fixed's V^M: the reference's car grid (default), its network, or the suite's (D6)")
     p.set_defaults(func=_cmd_demo)
 
     from mbb_suite.experiments import preflight   # light: numpy only

@@ -13,11 +13,12 @@ def test_demo_trains_both_arms_and_writes_curve_pictures_and_recordings(tmp_path
     for name in ("car", "quadrotor", "trap_goal"):
         assert matplotlib.image.imread(tmp_path / f"{name}.png").shape[:2] == (480, 480)
     assert (tmp_path / "car_curve.png").exists() and (tmp_path / "car_curve.csv").read_text().count("\n") > 2
-    for path in ("car_vi_greedy.rrd", "car_vi-fixed.rrd", "results/car/ppo-vi-fixed-lam0.95/seed0/replay.rrd",
+    for path in ("car_vi_greedy.rrd", "car_vi-fixed.rrd", "results/car/ppo-vi-fixed-lam0.95-fair-oe83c93/seed0/replay.rrd",
                  "results/car/ppo-baseline-lam0.95/seed0/replay.rrd"):
         assert (tmp_path / path).stat().st_size > 10_000, path
     assert "car VI-greedy episode: goal" in out and str(tmp_path / "car_vi-fixed.rrd") in out
-    assert "baseline  average return" in out and "vi-fixed  average return" in out
+    assert "baseline  last 100 episodes: average return" in out and "vi-fixed  last 100 episodes" in out
+    assert "success" in out
 
 
 def test_replay_of_a_training_run(tmp_path, capsys):

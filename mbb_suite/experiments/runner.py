@@ -501,8 +501,9 @@ def cell_vm_path(cfg: RunConfig, task: task_lib.Task, gamma: float) -> "str | No
         return None
     if cfg.vm:
         return cfg.vm
-    if protocol_options(cfg, task)["vm_source"] == "reference":
-        path = protocol_lib.reference_vm(task, cfg.variant, cfg.algo)
+    source = protocol_options(cfg, task)["vm_source"]
+    if source.startswith("reference"):
+        path = protocol_lib.reference_vm(task, cfg.variant, cfg.algo, source)
         if path is not None:
             return str(data_dir("baselines") / path)
     return str(default_vm_path(task, cfg.variant, gamma))
@@ -511,7 +512,7 @@ def cell_vm_path(cfg: RunConfig, task: task_lib.Task, gamma: float) -> "str | No
 def _load_vm(cfg: RunConfig, task: task_lib.Task, path: str, gamma: float):
     """Load a cell's V^M; an artifact discounted per backup instead of by gamma (D6 overridden, the
     reference's) only where the cell asked for it (the protocol's reference V^M, or ``--vm``)."""
-    allowed = bool(cfg.vm) or protocol_options(cfg, task)["vm_source"] == "reference"
+    allowed = bool(cfg.vm) or protocol_options(cfg, task)["vm_source"].startswith("reference")
     if value.read_metadata(path).get("discount_override") and allowed:
         # its discount is per backup, not the RL gamma: used as it is at any gamma, as the reference did
         return value.load(path, task=task, discount_override=True)

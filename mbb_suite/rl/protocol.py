@@ -21,8 +21,10 @@ option              ``fair`` (default)         ``paper`` (the reference code)
 ``vf_coef``         0.5 (SB3)                  1.0
 ``vm_source``       ``suite``: our V^M (D6)    ``reference``: the car's VI V^M is the network the paper's runs
                                                loaded (``baselines/vm_vi_car_reference.pt``, 0.93 per 0.6 s
-                                               backup); arms without a recovered reference V^M (the car's
-                                               MPC V^M, the quadrotor tasks) keep ours
+                                               backup; TD3: its raw grid); ``reference-grid``: the raw grid
+                                               (``vi_car_reference.npz``) for PPO too; arms without a
+                                               recovered reference V^M (the car's MPC V^M, the quadrotor
+                                               tasks) keep ours
 ``policy_loss``     ``clip`` (PPO)             ``clip``; ``pg`` is the reference's A2C (no ratio, no clipping:
                                                loss = -mean(A log pi(a|s))), for its Trap-Goal tuning
 ``td3_lr``          1e-3 (Table II)            3e-4 (the code)
@@ -47,7 +49,7 @@ FAIR = {"normalisation": "task", "kl_stop": "none", "forced_reset": False, "vf_c
 PAPER = {"normalisation": "per-arm", "kl_stop": "auto", "forced_reset": True, "vf_coef": 1.0,
          "vm_source": "reference", "policy_loss": "clip", "td3_lr": 3e-4, "td3_timeout": "truncation"}
 PROTOCOLS = {"fair": FAIR, "paper": PAPER}
-CHOICES = {"normalisation": ("task", "per-arm"), "vm_source": ("suite", "reference"),
+CHOICES = {"normalisation": ("task", "per-arm"), "vm_source": ("suite", "reference", "reference-grid"),
            "policy_loss": ("clip", "pg"), "td3_timeout": ("terminal", "truncation")}
 KL_STOP = {"car": 0.5, "quadrotor": 0.015, "trap_goal": 0.05}   # the reference's thresholds per task family
 # The recovered reference V^M artifacts (in baselines/), by task family and V^M source. The car's MPC
@@ -102,7 +104,7 @@ def resolve(protocol: str, options: dict, task) -> dict:
         resolved["kl_stop"] = None
     else:
         resolved["kl_stop"] = float(resolved["kl_stop"])
-    if resolved["vm_source"] == "reference" and not any(k[0] == kin for k in REFERENCE_VM):
+    if resolved["vm_source"].startswith("reference") and not any(k[0] == kin for k in REFERENCE_VM):
         resolved["vm_source"] = "suite"   # no reference V^M was recovered for this task
     for key in ("vf_coef", "td3_lr"):
         resolved[key] = float(resolved[key])
@@ -128,10 +130,10 @@ def effective(protocol: str, options: dict, algo: str = "ppo", variant: str = "b
     return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
 
 
-def reference_vm(task, variant: str, algo: str = "ppo") -> "str | None":
+def reference_vm(task, variant: str, algo: str = "ppo", source: str = "reference") -> "str | None":
     """The file name of the reference V^M for ``task``, an MBB ``variant`` and ``algo`` (None if none was
-    recovered)."""
-    return REFERENCE_VM.get((family(task), variant.split("-")[0], algo))
+    recovered); ``source="reference-grid"``: the raw grid for every algorithm."""
+    return REFERENCE_VM.get((family(task), variant.split("-")[0], "td3" if source == "reference-grid" else algo))
 
 
 def suffix(protocol: str, options: dict, algo: str = "ppo", variant: str = "baseline") -> str:
