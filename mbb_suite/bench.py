@@ -788,7 +788,7 @@ def _projected_calls(component: str, cfg, n_steps: int, total: int) -> int | Non
     if component == "checkpoint saves":
         return (steps - 1) // cfg.checkpoint_every    # the last one is replaced by model.zip (after learn)
     if component == "ghost critic fit":     # PPO MBB arms only
-        return iterations if cfg.variant != "baseline" and cfg.ghost_critic else 0
+        return iterations if cfg.variant != "baseline" and cfg.wants_ghost else 0
     if component == "CSV rows (excl. evaluate)":
         return iterations
     if component == "recordings (Rerun)":   # iterations 0, N, 2N, ... and one of the trained policy
@@ -876,7 +876,7 @@ def _bench_cell_overhead(opts: Options) -> dict:
         "target_cell_over_bare": CELL_TARGET_RATIO, "torch_threads": 1, "cell_set": settings,
         "cell_settings": {"eval_every": defaults.eval_every, "eval_episodes": defaults.eval_episodes,
                           "checkpoint_every": defaults.checkpoint_every, "replay_every": defaults.replay_every,
-                          "replay_episodes": defaults.replay_episodes, "ghost_critic": defaults.ghost_critic},
+                          "replay_episodes": defaults.replay_episodes, "ghost_critic": defaults.wants_ghost},
         "variants": {}}
     rows, parts_rows = [], []
     for (variant, lam), pairs in zip(CELL_VARIANTS, runs.values()):

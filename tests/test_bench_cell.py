@@ -47,8 +47,8 @@ def test_cell_overhead_reports_ratio_and_breakdown_per_variant(tmp_path, capsys)
             assert {"seconds", "calls", "of_bare", "projected_300k_calls", "projected_300k_seconds"} <= set(comp)
         pair = v["median_pair"]
         assert pair["bare"]["steps"] == pair["cell"]["steps"] == 1024
-    # the ghost is fitted once per iteration in the MBB arm's cell only; the bare arms have none
-    assert result["variants"]["vi-fixed"]["components"]["ghost critic fit"]["calls"] == 1
+    # a default cell reads no ghost V^pi, so none is fitted (RunConfig.wants_ghost); the bare arms have none
+    assert result["variants"]["vi-fixed"]["components"]["ghost critic fit"]["calls"] == 0
     assert result["variants"]["baseline"]["components"]["ghost critic fit"]["calls"] == 0
     assert "ghost" not in result["variants"]["vi-fixed"]["median_pair"]["bare"]["calls"]
 

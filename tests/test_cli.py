@@ -24,7 +24,7 @@ def test_demo_trains_both_arms_and_writes_curve_pictures_and_recordings(tmp_path
 def test_replay_of_a_training_run(tmp_path, capsys):
     from mbb_suite.experiments import runner
 
-    run = runner.train(runner.RunConfig(task="car", variant="vi-fixed", timesteps=256, out=str(tmp_path),
+    run = runner.train(runner.RunConfig(task="car", variant="vi-fixed", timesteps=256, out=str(tmp_path), ghost_critic=True,
                                         eval_every=256, eval_episodes=1, overrides={"n_steps": 256, "n_epochs": 1}))
     assert cli.main(["replay", "--run", str(run), "--episodes", "1"]) == 0
     assert (run / "replay_final.rrd").stat().st_size > 10_000

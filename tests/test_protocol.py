@@ -234,3 +234,22 @@ def test_option_flags_parse_as_toml_values():
         "kl_stop": 0.5, "forced_reset": True, "normalisation": "per-arm"}
     with pytest.raises(UserError, match="KEY=VALUE"):
         runner.parse_options(["kl_stop"])
+
+
+def test_the_ghost_critic_is_fitted_where_something_reads_it():
+    assert not RunConfig(task="car", variant="vi-fixed").wants_ghost                 # ~25 % of an MBB cell saved
+    assert RunConfig(task="car", variant="vi-fixed", replay_every=5).wants_ghost       # V^pi along replayed paths
+    assert RunConfig(task="car", variant="vi-fixed", snapshot_iterations=(20,)).wants_ghost   # fig5
+    assert RunConfig(task="car", variant="vi-fixed", gradient_probe=True, ghost_critic=False).wants_ghost   # fig6
+    assert RunConfig(task="car", variant="vi-fixed", ghost_critic=True).wants_ghost
+
+
+def test_loading_a_value_network_leaves_the_random_stream_alone():
+    from mbb_suite import value
+    from mbb_suite.paths import data_dir
+
+    torch.manual_seed(3)
+    expected = torch.rand(3)
+    torch.manual_seed(3)
+    value.load(data_dir("baselines") / "vm_vi_car.pt")
+    assert torch.equal(torch.rand(3), expected)   # a baseline cell's recordings load V^M: same training

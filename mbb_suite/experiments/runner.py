@@ -82,7 +82,8 @@ class RunConfig:
     replay_every: int = 0                # Rerun: record evaluation episodes every N iterations (0: never)
     replay_episodes: int = 2
     gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
-    ghost_critic: bool = True            # PPO MBB variants: also fit a ghost V^pi (replays, fig5/fig6)
+    ghost_critic: bool | None = None     # PPO MBB variants: also fit a ghost V^pi; None: where it is read
+                                         # (replays, snapshots for fig5, the gradient probe of fig6)
     protocol: str = "fair"               # training machinery (mbb_suite.rl.protocol): "fair" or "paper"
     protocol_options: dict = field(default_factory=dict)   # single options flipped on top of the protocol
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
@@ -111,6 +112,15 @@ class RunConfig:
         protocol_lib.check(self.protocol, self.protocol_options)
         if not isinstance(self.overrides, dict):
             raise UserError(f"overrides must be a dict of hyper-parameters, got {self.overrides!r}")
+
+    @property
+    def wants_ghost(self) -> bool:
+        """Whether an MBB PPO arm fits the ghost V^pi: ``ghost_critic``, or (None) when something reads it --
+        Rerun replays (V^pi along the path), policy snapshots (fig5's baseline advantages), the gradient
+        probe. The ghost never changes the policy's steps; it costs ~25 % of an MBB cell's time."""
+        if self.ghost_critic is not None:
+            return bool(self.ghost_critic) or self.gradient_probe
+        return bool(self.replay_every or self.snapshot_iterations or self.gradient_probe)
 
     @property
     def cell(self) -> str:
@@ -555,7 +565,7 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     if cfg.algo == "ppo":
         if vm is not None:   # no V^pi head; a ghost V^pi for replays and the gradient figures
             policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"]["pi"], vf=[])
-            policy_kwargs["ghost_critic"] = cfg.ghost_critic
+            policy_kwargs["ghost_critic"] = cfg.wants_ghost
         policy_kwargs.update(optimizer_class=PerTensorClippedAdam,
                              optimizer_kwargs={"eps": 1e-5, "max_grad_norm": hyper.pop("max_grad_norm")})
         policy_kwargs.pop("log_std_init", None)

@@ -55,7 +55,7 @@ class Sweep:
     replay_every: int = 0
     replay_episodes: int = 2
     gradient_probe: bool = False
-    ghost_critic: bool = True
+    ghost_critic: bool | None = None   # None: where something reads it (RunConfig.wants_ghost)
     protocol: str = "fair"
     protocol_options: dict = field(default_factory=dict)
 
@@ -164,8 +164,8 @@ def load_sweep(path: "str | Path") -> Sweep:
     probe = r._raw("gradient_probe", False)
     if not isinstance(probe, bool):
         raise r.error("gradient_probe", f"expected true or false, got {probe!r}")
-    ghost = r._raw("ghost_critic", True)
-    if not isinstance(ghost, bool):
+    ghost = r._raw("ghost_critic", None)
+    if ghost is not None and not isinstance(ghost, bool):
         raise r.error("ghost_critic", f"expected true or false, got {ghost!r}")
     protocol = r.string("protocol", "fair")
     protocol_options = r._raw("protocol_options", {})

@@ -217,7 +217,8 @@ def load(path: "str | Path", task=None, gamma: float | None = None, *,
     if path.suffix == ".pt":
         payload = _read_pt(path)
         check_metadata(payload["metadata"], str(path), task, gamma, discount_override=discount_override)
-        model = MLPValue(payload["obs_dim"], tuple(payload["hidden"]))
+        with torch.random.fork_rng(devices=[]):   # loading never moves the caller's random stream
+            model = MLPValue(payload["obs_dim"], tuple(payload["hidden"]))
         model.load_state_dict(payload["state_dict"])
         return _MLPArtifact(model, payload["metadata"])
     raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
