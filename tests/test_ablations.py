@@ -42,7 +42,8 @@ set = ["action.low=[-0.9, -2.0]"]
 def test_the_shipped_study_reads_and_shares_cells(tmp_path):
     study = ablations.load_study(STUDY)
     groups = {i.group for i in study.items}
-    assert groups == {"trap_goal", "car", "quadrotor"}
+    assert groups == {"trap_goal", "car", "quadrotor", "td3_car"}
+    assert all(c.algo == "td3" for c in ablations.cells(study, tmp_path, only=("D1",))["D1"]["baseline"])
     for item in study.items:
         if item.kind in ("add", "leave-one-out"):
             assert ablations.compared_with(study, item) is not None

@@ -253,3 +253,21 @@ def test_loading_a_value_network_leaves_the_random_stream_alone():
     torch.manual_seed(3)
     value.load(data_dir("baselines") / "vm_vi_car.pt")
     assert torch.equal(torch.rand(3), expected)   # a baseline cell's recordings load V^M: same training
+
+
+def test_vm_source_picks_the_reference_v_m_where_one_was_recovered():
+    from pathlib import Path
+
+    def vm(task, variant="vi-fixed", algo="ppo", proto="paper", options=None):
+        cfg = RunConfig(task=task, algo=algo, variant=variant, protocol=proto, protocol_options=options or {})
+        return Path(runner.cell_vm_path(cfg, cfg.load_task(), 0.998 if algo == "ppo" else 0.99)).name
+
+    assert vm("car") == "vm_vi_car_reference.pt"                     # PPO: the network the paper's runs loaded
+    assert vm("car", algo="td3") == "vi_car_reference.npz"           # TD3: the raw grid, as the reference's TD3
+    assert vm("car", options={"vm_source": "reference-grid"}) == "vi_car_reference.npz"
+    assert vm("car", proto="fair") == "vm_vi_car.pt"                 # the suite's (D6)
+    assert vm("car", options={"vm_source": "suite"}) == "vm_vi_car.pt"
+    assert vm("car", "mpc-fixed") == "vm_mpc_car.pt"                 # no reference MPC V^M: the suite's
+    assert vm("quadrotor", "mpc-fixed") == "vm_mpc_quadrotor.pt"     # none recovered for the quadrotor
+    model, _, _ = _model("vi-fixed", "paper")
+    assert model.value_model.metadata["discount_override"] and model.value_model.metadata["source"] == "reference"

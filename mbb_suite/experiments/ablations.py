@@ -17,8 +17,9 @@ group's start for ``add``, the group's full item with the same lambda for ``leav
 
 Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; finished cells are
 skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
-only reads what has finished (an item with missing seeds says so). ``--quick``: one seed, 512 steps
-in 256-step iterations, into ``RESULTS/ablations/quick`` -- the whole pipeline in a few minutes.
+only reads what has finished (an item with missing seeds says so). ``--quick``: one seed, 512 PPO
+steps in 256-step iterations (TD3: 2,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
+the whole pipeline in a few minutes.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from mbb_suite._io import UserError, check_int, write_text
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
-QUICK = {"timesteps": 512, "overrides": {"n_steps": 256, "batch_size": 64}}
+QUICK = {"timesteps": {"ppo": 512, "td3": 2000}, "overrides": {"ppo": {"n_steps": 256, "batch_size": 64},
+                                         "td3": {"learning_starts": 256, "batch_size": 64}}}
 BOOTSTRAP = 2000
 
 
@@ -59,6 +61,7 @@ class Group:
     label: str
     timesteps: int
     variants: tuple[str, str]      # (baseline, MBB arm)
+    algo: str = "ppo"
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,7 @@ def load_study(path: "str | Path") -> Study:
     """Read and check a study file; a bad field raises ``TaskError`` naming the file and field."""
     from mbb_suite.experiments.runner import RunConfig
     from mbb_suite.rl.ppo import VARIANTS
+    from mbb_suite.rl.td3 import VARIANTS as TD3_VARIANTS
 
     path = Path(path)
     r = _Reader(path, read_toml(path, "ablation study"), "")
@@ -100,9 +104,13 @@ def load_study(path: "str | Path") -> Study:
     for key in list(groups_table.table):
         g = groups_table.sub(key)
         variants = tuple(g.strings("variants", 2))
-        if variants[0] != "baseline" or variants[1] not in VARIANTS[1:]:
-            raise g.error("variants", f"expected ['baseline', <an MBB variant>], got {list(variants)}")
-        groups[key] = Group(key, g.string("label", key), g.integer("timesteps", positive=True), variants)
+        algo = g.string("algo", "ppo")
+        if algo not in ("ppo", "td3"):
+            raise g.error("algo", f"expected 'ppo' or 'td3', got {algo!r}")
+        allowed = VARIANTS[1:] if algo == "ppo" else TD3_VARIANTS[1:]
+        if variants[0] != "baseline" or variants[1] not in allowed:
+            raise g.error("variants", f"expected ['baseline', one of {list(allowed)}], got {list(variants)}")
+        groups[key] = Group(key, g.string("label", key), g.integer("timesteps", positive=True), variants, algo)
         g.done()
     raw_items = r._raw("items")
     if not isinstance(raw_items, list) or not raw_items:
@@ -135,8 +143,8 @@ def load_study(path: "str | Path") -> Study:
                     dict(overrides))
         t.done()
         try:
-            RunConfig(task=item.task, task_set=item.task_set, lam=item.lam, protocol=item.protocol,
-                      protocol_options=item.options)
+            RunConfig(task=item.task, task_set=item.task_set, algo=groups[group].algo, lam=item.lam,
+                      protocol=item.protocol, protocol_options=item.options)
         except UserError as exc:
             raise TaskError(f"{path}: items[{k}] ({item_name}): {exc}") from None
         items.append(item)
@@ -179,11 +187,12 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
     table = {}
     for item in chosen:
         group = study.groups[item.group]
-        steps = QUICK["timesteps"] if quick else (timesteps or group.timesteps)
-        overrides = {**item.overrides, **(QUICK["overrides"] if quick else {})}
+        steps = QUICK["timesteps"][group.algo] if quick else (timesteps or group.timesteps)
+        overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
         chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
         table[item.name] = {
-            variant: [RunConfig(task=item.task, task_set=item.task_set, variant=variant, lam=item.lam, seed=seed,
+            variant: [RunConfig(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
+                                lam=item.lam if group.algo == "ppo" else 1.0, seed=seed,
                                 timesteps=steps, out=out, eval_every=study.eval_every, eval_episodes=1,
                                 ghost_critic=study.ghost_critic, protocol=item.protocol,
                                 protocol_options=dict(item.options), overrides=dict(overrides))
@@ -236,8 +245,8 @@ def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     success, returns, trap = [], [], []
     for cfg in cfgs:
         run_dir = cfg.run_dir()
-        if not (run_dir / "DONE").exists():
-            continue
+        if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
+            continue   # not finished (or too short for a progress row): counted in "seeds n/of"
         rows = read_progress(run_dir / "progress.csv")
         success.append(float(rows[-1]["success_rate"]))
         returns.append(float(rows[-1]["mean_return"]))
