@@ -151,7 +151,7 @@ LAZY_COMMANDS = {
     "eval": ("mbb_suite.experiments.evaluate", "add_eval_parser",
              "evaluate a policy (random, vi-greedy, mpc or a model.zip)"),
     "ablations": ("mbb_suite.experiments.ablations", "add_ablations_parser",
-                  "the ablation study: which setting causes the MBB effect (trains, then writes its table)"),
+                  "the ablation study: which setting causes the MBB effect (trains its cells, then writes the table and figure)"),
     "sweep": ("mbb_suite.experiments.sweep", "add_sweep_parser",
               "run a sweep file (tasks x algos x variants x lambdas x seeds)"),
     "curves": ("mbb_suite.experiments.curves", "add_curves_parser",
