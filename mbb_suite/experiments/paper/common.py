@@ -1,0 +1,159 @@
+"""What every paper target shares: the :class:`Budget`, running a target's sweep files, the cell
+folders, the colours, and writing a figure with its CSV and JSON (``_finish``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from mbb_suite.paths import data_dir
+
+
+COLOURS = {"baseline": "#d62728", "vi-fixed": "#1f77b4", "vi-update": "#17becf", "mpc-fixed": "#2ca02c",
+           "mpc-update": "#bcbd22"}
+QUICK_PPO = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
+QUICK_TD3 = {"learning_starts": 1000, "batch_size": 64}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much of the paper's experiment to run: ``None`` fields keep the sweep file's values."""
+
+    timesteps: int | None = None
+    seeds: int | None = None
+    quick: bool = False
+    protocol: str = "paper"      # the training machinery (mbb_suite.rl.protocol): the reference's by default
+    v0: bool = False             # the v0 tasks (car_v0, ...) instead of the v1 ones
+
+    def __post_init__(self) -> None:
+        from mbb_suite._io import check_choice, check_int
+        from mbb_suite.rl.protocol import PROTOCOLS
+
+        check_int("--timesteps", self.timesteps, 1, optional=True)
+        check_int("--seeds", self.seeds, 1, optional=True)
+        check_choice("--protocol", self.protocol, tuple(PROTOCOLS))
+
+    @property
+    def label(self) -> str:
+        return self.label_for(None)
+
+    def label_for(self, seeds_run: int | None) -> str:
+        """The budget in words; ``seeds_run`` (the seeds a target actually used) replaces the default
+        count, which is the sweep files' (5 for the paper's curves, 1 for fig6)."""
+        setting = f"{'v0' if self.v0 else 'v1'} tasks, {self.protocol} protocol"
+        if self.quick:
+            return f"QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result; {setting}"
+        steps = f"{self.timesteps // 1000}K steps" if self.timesteps else "300K steps (paper)"
+        n = self.seeds or seeds_run
+        seeds = f"{n} seed{'' if n == 1 else 's'}" if n else "the sweep files' seeds (paper)"
+        return f"budget: {steps} x {seeds}; {setting}"
+
+    def apply(self, sweep):
+        """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol, v0 tasks)."""
+        changes = {"protocol": self.protocol}
+        if self.v0:
+            changes["tasks"] = tuple(f"{t}_v0" if isinstance(t, str) else t for t in sweep.tasks)
+        if self.quick:
+            ppo = "ppo" in sweep.algos
+            changes.update(timesteps=512 if ppo else 2000, seeds=(0,), eval_every=256 if ppo else 1000,
+                           eval_episodes=1, replay_episodes=1, replay_every=2 if sweep.replay_every else 0,
+                           snapshot_iterations=tuple(range(1, len(sweep.snapshot_iterations) + 1)),
+                           overrides={"ppo": dict(QUICK_PPO), "td3": dict(QUICK_TD3)})
+        if self.timesteps:
+            changes["timesteps"] = self.timesteps
+        if self.seeds:
+            changes["seeds"] = tuple(range(self.seeds))
+        return replace(sweep, **changes)
+
+
+def _sweeps(name: str) -> list[Path]:
+    files = sorted(data_dir("baselines").joinpath("sweeps").glob(f"{name}*.toml"))
+    if not files:
+        raise FileNotFoundError(f"no sweep file baselines/sweeps/{name}*.toml")
+    return files
+
+
+def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = None, progress: bool = True):
+    """Run the sweep files of ``name`` under ``budget`` into ``results``; returns the applied sweeps."""
+    from mbb_suite.experiments.sweep import load_sweep, run_sweep
+
+    sweeps = []
+    for path in _sweeps(name):
+        sweep = budget.apply(load_sweep(path))
+        sweep = replace(sweep, out=str(results / Path(sweep.out).name))
+        statuses = run_sweep(sweep, "inline" if workers == 1 else "local", workers, progress=progress)
+        failed = [s for s in statuses if s["status"] == "failed"]
+        if failed:
+            details = "\n".join(f"  {s['cell']}: {s['error']}" for s in failed)
+            raise RuntimeError(f"{len(failed)} cell(s) of {path.name} failed:\n{details}")
+        sweeps.append(sweep)
+    return sweeps
+
+
+def _cell_dir(sweep, task: str, algo: str, variant: str, lam: float) -> Path:
+    from mbb_suite.rl.protocol import suffix
+
+    lam_tag = f"lam{lam:g}" if algo == "ppo" else "lam-"
+    tag = suffix(sweep.protocol, sweep.protocol_options, algo, variant)
+    return Path(sweep.out) / task / f"{algo}-{variant}-{lam_tag}{tag}"
+
+
+def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> Path:
+    from mbb_suite._io import atomic_path
+
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def _subplots(rows: int, cols: int, panel: tuple[float, float], **kwargs):
+    """A figure of ``rows x cols`` panels of ``panel`` inches each; ``axes`` is always 2-D."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(rows, cols, figsize=(panel[0] * cols, panel[1] * rows), dpi=110, squeeze=False, **kwargs)
+
+
+def _label(variant: str, lam: float | None = None) -> str:
+    return variant if lam is None else f"{variant} λ={lam:g}"
+
+
+CURVE_FIELDS = ["task", "series", "metric", "timesteps", "mean", "std", "seeds"]
+
+
+def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-") -> None:
+    """Plot a cell's band (``curves.plot_band``) and add its numbers to ``rows`` (CURVE_FIELDS)."""
+    from mbb_suite.experiments.curves import plot_band
+
+    steps, mean, std, n = plot_band(ax, cell, column, series, colour, style)
+    rows += [{"task": task, "series": series, "metric": column, "timesteps": int(s), "mean": float(m),
+              "std": float(d), "seeds": n} for s, m, d in zip(steps, mean, std)]
+
+
+def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,
+            cells: list[str], extra: dict | None = None) -> Path:
+    """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json."""
+    from mbb_suite._io import write_text
+    from mbb_suite.experiments.figures import save_figure
+
+    seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
+    label = budget.label_for(seeds_run)
+    fig.suptitle(f"{title} — {label}", fontsize=9)
+    png = save_figure(fig, out_dir / f"{name}.png")
+    _write_csv(out_dir / f"{name}.csv", fields, rows)
+    meta = {"target": name, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
+            "quick": budget.quick, "cells": cells, "wall_s": round(time.time() - started, 1), **(extra or {})}
+    write_text(out_dir / f"{name}.json", json.dumps(meta, indent=2))
+    return png
+
+
+def _cells_of(sweeps) -> list[str]:
+    return sorted({str(Path(c.run_dir()).parent) for s in sweeps for c in s.cells()})

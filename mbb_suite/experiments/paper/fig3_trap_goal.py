@@ -1,0 +1,64 @@
+"""fig3: Trap-Goal goal and trap rates vs samples, baseline vs VI-fixed (lambda = 0.95), and example
+trajectories of the final policies (``fig3_trajectories.csv``). fig5 reuses these runs.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from mbb_suite.experiments.paper.common import (
+    COLOURS, CURVE_FIELDS, Budget, _cell_dir, _cells_of, _curve, _finish, _subplots, _write_csv, run_sweeps,
+)
+
+
+def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
+    from mbb_suite.experiments.policies import ModelPolicy
+    from mbb_suite import envs
+    from mbb_suite.viz.rerun import run_episode
+
+    policy = ModelPolicy(sorted(cell.glob("seed*"))[0])
+    env = envs.make(task)
+    try:
+        return [run_episode(env, policy, seed=seed + k, index=k) for k in range(episodes)]
+    finally:
+        env.close()
+
+
+def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path:
+    """Trap-Goal goal and trap rates vs samples, and ``episodes`` trajectories of each arm's seed-0 policy."""
+    from mbb_suite import task as task_lib
+    from mbb_suite.experiments.figures import arena_axes, EVENT_COLOURS
+
+    started = time.time()
+    (sweep,) = run_sweeps("fig3", budget, results, workers)
+    (task_name,) = sweep.tasks
+    task = task_lib.load(task_name)
+    (lam,) = sweep.lams
+    fig, (axes,) = _subplots(1, 2 + len(sweep.variants), (4.6, 4.2))
+    rows: list[dict] = []
+    for ax, column, title in ((axes[0], "success_rate", "goal rate"), (axes[1], "trap_rate", "trap rate")):
+        for variant in sweep.variants:
+            _curve(ax, rows, _cell_dir(sweep, task_name, "ppo", variant, lam), column, task_name, variant,
+                   COLOURS.get(variant))
+        ax.set(xlabel="training samples (x1000)", ylabel=f"{title} (last 100 episodes)", title=f"{title}, λ = {lam:g}",
+               ylim=(-0.05, 1.05))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    trajectory_rows = []
+    for ax, variant in zip(axes[2:], sweep.variants):
+        cell = _cell_dir(sweep, task_name, "ppo", variant, lam)
+        arena_axes(ax, task)
+        for ep in _trajectories(cell, task, episodes, seed=30_000):
+            p = task.position(ep.states)
+            ax.plot(p[:, 0], p[:, 1], color=EVENT_COLOURS.get(ep.outcome, "#1f77b4"), lw=1.3)
+            ax.plot(*p[0], "o", color=EVENT_COLOURS.get(ep.outcome, "#1f77b4"), ms=3)
+            trajectory_rows.append({"variant": variant, "episode": ep.index, "seed": ep.seed, "outcome": ep.outcome,
+                                    "steps": ep.steps, "return": ep.total_reward})
+        ax.set_title(f"{variant}, seed 0: {episodes} episodes\n(blue goal, pink trap, red collision, grey timeout)",
+                     fontsize=8)
+    _write_csv(results / "figures" / "fig3_trajectories.csv", ["variant", "episode", "seed", "outcome", "steps",
+                                                               "return"], trajectory_rows)
+    title = "Fig. 3: Trap-Goal"
+    return _finish(fig, title, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
+                   {"trajectories": trajectory_rows})
