@@ -40,6 +40,9 @@ solver settings, counts, version, source ``"mpc"``).
 By default (``feasible_only=True``) only successful solves contribute rows; ``--no-feasible-only``
 labels and includes the failed solves' trajectories too (the paper kept feasible and/or infeasible
 ones, paper_spec §5.2). Either way every start's status is in the file.
+
+Where the steps live: 1-2 in :mod:`mbb_suite.mpc.starts`, 3 in :mod:`mbb_suite.mpc.labels`; this module
+runs the pipeline (chunks, pool, resume, assembly), writes the file and holds the CLI.
 """
 
 from __future__ import annotations
@@ -60,135 +63,13 @@ from mbb_suite import task as task_lib
 from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, exit_if_orphaned,
                            init_worker_process, stop_on_signals, stop_reason)
 from mbb_suite.mpc.config import MPCConfig
-from mbb_suite.mpc.solver import MPCResult, MPCSolver, box_distance, obstacle_boxes
+from mbb_suite.mpc.labels import GOAL_TOLERANCE, label_trajectory, state_events  # noqa: F401
+from mbb_suite.mpc.starts import _sampling_box, sample_starts, solve_starts  # noqa: F401
 
 __all__ = ["sample_starts", "solve_starts", "state_events", "label_trajectory", "generate", "save_dataset",
            "add_mpc_parser", "run_mpc", "GOAL_TOLERANCE"]
 
-GOAL_TOLERANCE = 1e-6   # slack of the goal test in labels: IPOPT leaves s_H on the boundary of Gamma_3 up to tol
 PART_FORMAT = "mbb-suite/mpc-parts/1"
-
-
-# --- starts ---------------------------------------------------------------------------------------
-def _sampling_box(task: task_lib.Task, config: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Box of the free-space starts: the positions over the arena shrunk by the robot radius, the
-    other coordinates over the task's ``[vi.grid]`` box (its value-function domain; the angle over
-    [-pi, pi] if there is none), everything intersected with the MPC state bounds S~."""
-    radius = task.params["radius"]
-    grid = task.extra.get("vi", {}).get("grid", {})
-    if "low" in grid and "high" in grid:
-        low, high = np.array(grid["low"], dtype=float), np.array(grid["high"], dtype=float)
-    else:
-        low, high = np.array(task.start_low, dtype=float), np.array(task.start_high, dtype=float)
-        low[task.robot.angle_index], high[task.robot.angle_index] = -np.pi, np.pi
-    pos = list(task.robot.position_index)
-    low[pos], high[pos] = task.arena_low + radius, task.arena_high - radius
-    low, high = np.maximum(low, config.state_low), np.minimum(high, config.state_high)
-    if np.any(low > high):
-        raise ValueError(f"{task.path}: the start sampling box is empty (low {low.tolist()}, high {high.tolist()})")
-    return low, high
-
-
-def sample_starts(task: "str | task_lib.Task", n: int, seed: int, region: str = "free") -> np.ndarray:
-    """``(n, state_dim)`` starts from ``np.random.default_rng(seed)``.
-
-    ``region="free"`` (the dataset default): uniform over :func:`_sampling_box`, rejecting states that
-    are already terminal (D5 events: collision -- robot disc overlapping an obstacle or a wall --,
-    tilt, goal, trap) and states problem (15) cannot start from (closer than ``d_min`` to an MPC
-    obstacle box: the dual constraint holds at ``k = 0`` too). ``region="start"``: uniform over the
-    env's start box ``[start] low..high``. Free space is the reduced model's (its obstacles).
-    """
-    task = task_lib.load(task).reduced()
-    rng = np.random.default_rng(seed)
-    if region == "start":
-        return rng.uniform(task.start_low, task.start_high, size=(n, task.state_dim))
-    if region != "free":
-        raise ValueError(f"unknown start region {region!r}, expected 'free' or 'start'")
-    config = MPCConfig.from_task(task)
-    low, high = _sampling_box(task, config)
-    boxes = obstacle_boxes(task, config)
-    out, have, tries = np.empty((n, task.state_dim)), 0, 0
-    while have < n:
-        s = rng.uniform(low, high, size=(2 * (n - have) + 16, task.state_dim))
-        ok = state_events(task, s) == "none"
-        if len(boxes):
-            ok &= np.all(box_distance(task.position(s), boxes) >= config.d_min, axis=-1)
-        take = s[ok][: n - have]
-        out[have:have + len(take)] = take
-        have += len(take)
-        tries += len(s)
-        if tries > 1000 * n + 10_000 and have < n:
-            raise ValueError(f"{task.path}: almost no free start in the box {low.tolist()}..{high.tolist()}")
-    return out
-
-
-def solve_starts(task: "str | task_lib.Task", starts: np.ndarray, solver: MPCSolver | None = None,
-                 progress=None) -> list[MPCResult]:
-    """Cold-solve problem (15) from every start (failures are kept, with their IPOPT status)."""
-    task = task_lib.load(task)
-    solver = solver if solver is not None else MPCSolver(task)
-    results = []
-    for i, s0 in enumerate(np.asarray(starts, dtype=float)):
-        results.append(solver.solve(s0))
-        if progress is not None:
-            progress(i, results[-1])
-    return results
-
-
-# --- labels ---------------------------------------------------------------------------------------
-def state_events(task: "str | task_lib.Task", states: np.ndarray, goal_tol: float = GOAL_TOLERANCE) -> np.ndarray:
-    """D5 event of each state ``(..., state_dim)`` as a string array: the first of ``collision``
-    (geometric: the position lies in an obstacle grown by the robot radius or outside the arena shrunk
-    by it, ``Task.in_obstacle`` / ``Task.outside_arena``), ``tilt`` (``|angle| > limits.tilt_angle``),
-    ``goal`` (the task's goal set, up to ``goal_tol``), ``trap`` (the trap set), else ``none``; the sets
-    are the reduced model's (``[model]``: Gamma_3 and its obstacles), the radius the full robot's."""
-    task = task_lib.load(task).reduced()
-    s = np.asarray(states, dtype=float)
-    p, angle = task.position(s), task.angle(s)
-    radius = task.params["radius"]
-    events = np.full(s.shape[:-1], "none", dtype=object)
-
-    def region_contains(region, tol):
-        if region.is_disc:
-            inside = np.linalg.norm(p - region.center, axis=-1) <= region.radius + tol
-        else:
-            inside = np.all((p >= region.low - tol) & (p <= region.high + tol), axis=-1)
-        if region.angle_center is not None:
-            inside &= np.abs(task_lib.wrap_angle(angle - region.angle_center)) <= region.angle_tolerance + tol
-        return inside
-
-    # Assign in reverse priority so that the first event of D5 wins.
-    if task.trap is not None:
-        events[region_contains(task.trap, 0.0)] = "trap"
-    events[region_contains(task.goal, goal_tol)] = "goal"
-    if task.tilt_angle is not None:
-        events[np.abs(angle) > task.tilt_angle] = "tilt"
-    events[task.in_obstacle(p, margin=radius) | task.outside_arena(p, margin=radius)] = "collision"
-    return events.astype(str)
-
-
-def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: float,
-                     goal_tol: float = GOAL_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
-    """Discounted sparse return of each state of one trajectory ``(T, state_dim)`` (paper_spec §5.2).
-
-    ``r_j`` is the task's reward of the D5 event of ``s_j`` (:func:`state_events`; 0 for ``none``);
-    going backwards, ``V_j = r_j`` if ``j`` is the last row or ``s_j`` is terminal, else
-    ``r_j + gamma V_{j+1}``; the trajectory is truncated after its first terminal state (no
-    bootstrap at the horizon end). Returns ``(labels, events)`` of the kept rows ``0..t*``.
-    """
-    task = task_lib.load(task).reduced()
-    events = state_events(task, states, goal_tol)
-    terminal = np.flatnonzero(events != "none")
-    end = int(terminal[0]) + 1 if len(terminal) else len(events)
-    events = events[:end]
-    rewards = np.array([0.0 if e == "none" else task.rewards[e] for e in events])
-    labels = np.empty(end)
-    for j in range(end - 1, -1, -1):
-        if j == end - 1 or events[j] != "none":
-            labels[j] = rewards[j]
-        else:
-            labels[j] = rewards[j] + gamma * labels[j + 1]
-    return labels, events
 
 
 # --- one chunk of starts (runs in a worker process) -----------------------------------------------
