@@ -83,7 +83,7 @@ class Study:
 
 def load_study(path: "str | Path") -> Study:
     """Read and check a study file; a bad field raises ``TaskError`` naming the file and field."""
-    from mbb_suite.experiments.runner import RunConfig
+    from mbb_suite.experiments.cell import RunConfig
     from mbb_suite.rl.ppo import VARIANTS
     from mbb_suite.rl.td3 import VARIANTS as TD3_VARIANTS
 
@@ -180,7 +180,7 @@ def compared_with(study: Study, item: Item) -> Item | None:
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
           seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
     """``{item name: {variant: [RunConfig per seed]}}`` of the study (``only``: these items)."""
-    from mbb_suite.experiments.runner import RunConfig
+    from mbb_suite.experiments.cell import RunConfig
 
     out = str(Path(results) / "ablations" / ("quick" if quick else "runs"))
     chosen = [study.item(n) for n in only] if only else list(study.items)

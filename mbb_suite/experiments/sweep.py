@@ -33,7 +33,7 @@ from pathlib import Path
 
 from mbb_suite._io import (STOP, Interrupted, UserError, check_choice, check_int, exit_if_orphaned,
                            init_worker_process, stop_on_signals, stop_reason)
-from mbb_suite.experiments.runner import RunConfig
+from mbb_suite.experiments.cell import RunConfig
 from mbb_suite.task import TaskError, _Reader, read_toml
 
 

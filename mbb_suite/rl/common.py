@@ -134,3 +134,14 @@ class TimeoutAsTruncation(gym.Wrapper):
         if terminated and info.get("event") == "timeout":
             terminated, truncated = False, True
         return obs, reward, terminated, truncated, info
+
+
+def model_vm(model, task: task_lib.Task):
+    """The V^M of a trained model: its own, else (a baseline run) the task's default VI V^M at the
+    model's gamma, for comparison; None when neither exists."""
+    from mbb_suite import value
+
+    if getattr(model, "value_model", None) is not None:
+        return model.value_model
+    path = value.default_artifact(task, "vi", model.gamma)
+    return value.load(path, task=task, gamma=model.gamma) if path.exists() else None

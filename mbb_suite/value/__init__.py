@@ -47,7 +47,8 @@ from mbb_suite import task as task_lib
 from mbb_suite._io import atomic_path, interactive
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
-__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "read_metadata", "save_mlp", "check_metadata", "mlp_sha256",
+__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "default_artifact", "read_metadata", "save_mlp",
+           "check_metadata", "mlp_sha256",
            "sample_free_states", "render_observations", "successor_ranking"]
 
 
@@ -222,6 +223,27 @@ def load(path: "str | Path", task=None, gamma: float | None = None, *,
         model.load_state_dict(payload["state_dict"])
         return _MLPArtifact(model, payload["metadata"])
     raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
+
+
+def default_artifact(task, source: str, gamma: float = 0.998) -> Path:
+    """The MLP V^M ``vm_<source>_*.pt`` (``source``: ``vi`` or ``mpc``) built for ``task``'s value hash and
+    ``gamma``: in the user data folder (``mbb-suite fit``'s default output) first, then the shipped
+    ``baselines/`` (so a variant that changes only the full system, e.g. ``car_v0`` or
+    ``--set robot.mass=1.3``, uses the same artifact); artifacts that override the discount (D6, the
+    reference's) are never a default. ``baselines/vm_<source>_<task>[_gamma<g>].pt`` (which may not
+    exist) otherwise."""
+    from mbb_suite.paths import data_dir, user_data_dir
+
+    task = task_lib.load(task)
+    user = sorted(user_data_dir().glob(f"vm_{source}_*.pt")) if user_data_dir().is_dir() else []
+    for path in user + sorted(data_dir("baselines").glob(f"vm_{source}_*.pt")):   # the user's fits first
+        meta = read_metadata(path)
+        if meta.get("discount_override"):
+            continue
+        if meta.get("value_hash") == task.value_hash and math.isclose(float(meta.get("gamma", -1)), gamma):
+            return path
+    suffix = "" if math.isclose(gamma, 0.998) else f"_gamma{gamma:g}"
+    return data_dir("baselines") / f"vm_{source}_{task.name}{suffix}.pt"
 
 
 # --- datasets: states with rays rendered in MuJoCo ------------------------------------------------

@@ -67,7 +67,7 @@ def _series(model, vm_module, obs: np.ndarray, rewards: np.ndarray) -> dict[str,
 def evaluation_episodes(model, task: task_lib.Task, episodes: int, seed: int, iteration: int | None = None
                         ) -> list[EpisodeRecord]:
     """``episodes`` deterministic episodes of ``model`` with V^M / V^pi / advantage series."""
-    from mbb_suite.experiments.runner import model_vm
+    from mbb_suite.rl.common import model_vm
 
     vm_module = model_vm(model, task)
     env = envs.make(task)

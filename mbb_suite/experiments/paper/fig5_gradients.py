@@ -117,7 +117,7 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
 def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None, minibatch: int = 64) -> Path:
     """cos(EST, GT) of MBB and baseline gradient estimates on identical samples of fig3's snapshots."""
     from mbb_suite import task as task_lib
-    from mbb_suite.experiments.runner import model_vm
+    from mbb_suite.rl.common import model_vm
     from mbb_suite.rl import MBBPPO
     from mbb_suite.rl.gradients import minibatch_gradients, standardise
 
