@@ -260,8 +260,9 @@ FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "su
 
 
 def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None) -> list[dict]:
-    """The study's table (one row per item and arm, the effect on the MBB arm's row), written to
-    ``RESULTS/figures/ablations[_quick].{csv,md,png}``; returns the rows."""
+    """The study's table (one row per item and arm, the effect on the MBB arm's row; items with no
+    finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
+    returns the rows."""
     table = cells(study, results, quick, timesteps, seeds, only)
     rng = np.random.default_rng(0)
     rows, effects = [], {}
@@ -270,6 +271,8 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             continue
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
+        if not any(len(arms[v][0]) for v in arms):
+            continue   # nothing finished yet: not in the table
         s_base, s_mbb = arms[base_variant][0], arms[mbb_variant][0]
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
         lo, hi = effect_ci(s_mbb, s_base, rng)
