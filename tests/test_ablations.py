@@ -53,6 +53,10 @@ def test_the_shipped_study_reads_and_shares_cells(tmp_path):
     assert table["C-vm"]["baseline"][0].run_dir() == table["Cfull"]["baseline"][0].run_dir()
     assert table["C-vm"]["vi-fixed"][0].run_dir() != table["Cfull"]["vi-fixed"][0].run_dir()
     assert table["T1"]["baseline"][0].timesteps == 102400 and table["C1"]["baseline"][0].timesteps == 300000
+    # the A2C items differ only in hyper-parameter overrides (gamma): each has its own folder
+    a2c, a2c_08 = table["T-a2c"]["vi-fixed"][0], table["T-a2c-0.8"]["vi-fixed"][0]
+    assert a2c.overrides["gamma"] == 0.99 and a2c_08.overrides["gamma"] == 0.8
+    assert a2c.run_dir() != a2c_08.run_dir() and "item-T-a2c" in str(a2c.run_dir())
 
 
 def test_bad_study_files_name_the_field(tmp_path):

@@ -15,8 +15,9 @@ IQM(MBB) - IQM(baseline) of the success rate, its CI from resampling both arms' 
 *matters* when that CI excludes the effect of the item it is compared with (``compare``; default the
 group's start for ``add``, the group's full item with the same lambda for ``leave-one-out``).
 
-Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; finished cells are
-skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
+Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; an item with
+hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own ``item-<name>/``
+folder; finished cells are skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
 only reads what has finished (an item with missing seeds says so). ``--quick``: one seed, 512 PPO
 steps in 256-step iterations (TD3: 2,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
 the whole pipeline in a few minutes.
@@ -190,10 +191,12 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
         steps = QUICK["timesteps"][group.algo] if quick else (timesteps or group.timesteps)
         overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
         chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
+        # hyper-parameter overrides are not part of a cell's name: such an item gets its own folder
+        item_out = str(Path(out) / f"item-{item.name}") if item.overrides else out
         table[item.name] = {
             variant: [RunConfig(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
                                 lam=item.lam if group.algo == "ppo" else 1.0, seed=seed,
-                                timesteps=steps, out=out, eval_every=study.eval_every, eval_episodes=1,
+                                timesteps=steps, out=item_out, eval_every=study.eval_every, eval_episodes=1,
                                 ghost_critic=study.ghost_critic, protocol=item.protocol,
                                 protocol_options=dict(item.options), overrides=dict(overrides))
                       for seed in chosen_seeds]
