@@ -45,6 +45,7 @@ class RunConfig:
     snapshot_iterations: tuple[int, ...] = ()   # PPO: also save the policy after these iterations
     replay_every: int = 0                # Rerun: record evaluation episodes every N iterations (0: never)
     replay_episodes: int = 2
+    recorder: str = "rerun"              # the training recorder plugin (runner.recorder) that replays use
     gradient_probe: bool = False         # PPO: per-iteration advantage ranges and gradient covariance (fig6)
     ghost_critic: bool | None = None     # PPO MBB variants: also fit a ghost V^pi; None: where it is read
                                          # (replays, snapshots for fig5, the gradient probe of fig6)

@@ -212,10 +212,8 @@ class _Progress(BaseCallback):
         return self.last_checkpoint if self.last_checkpoint > 0 else None
 
     def _record(self, iteration: int) -> None:
-        from mbb_suite.viz.training import record_training_evaluation   # viz sits beside experiments
-
-        record_training_evaluation(self.model, self.task, self.dir, iteration, self.cfg.replay_episodes,
-                                   seed=20_000 + self.cfg.seed * 100)
+        recorder(self.cfg.recorder)(self.model, self.task, self.dir, iteration, self.cfg.replay_episodes,
+                                    seed=20_000 + self.cfg.seed * 100)
 
     def _on_rollout_start(self) -> None:
         self.in_rollout, self.rollout_start = True, self.model.num_timesteps
@@ -244,6 +242,23 @@ class _Progress(BaseCallback):
             iteration = self.model.num_timesteps // self.model.n_steps
             if not (self.dir / "replay" / f"iter{iteration:03d}.npz").exists():
                 self._record(iteration)
+
+
+RECORDERS = "mbb_suite.recorders"   # the entry-point group of training recorders (pyproject.toml)
+
+
+def recorder(name: str = "rerun"):
+    """The training recorder ``name``: ``f(model, task, run_dir, iteration, episodes, seed)``, called every
+    ``replay_every`` iterations. Recorders are plugins (entry points of the group ``mbb_suite.recorders``;
+    the suite's ``rerun`` is :func:`mbb_suite.viz.training.record_training_evaluation`), so training
+    never imports the viz layer, which reads training's results."""
+    from importlib.metadata import entry_points
+
+    found = {ep.name: ep for ep in entry_points(group=RECORDERS)}
+    if name not in found:
+        raise UserError(f"replay_every: no training recorder {name!r} (entry points of {RECORDERS!r}: "
+                        f"{sorted(found) or 'none'}); reinstall the package (`make setup` / pip install -e .)")
+    return found[name].load()
 
 
 def save_model(model, path: Path) -> None:

@@ -15,7 +15,7 @@ up front from ``seed``, so the dataset does not depend on the worker count or th
 3. :func:`label_trajectory` -- D5 events along the planned states ``s_0..s_H``, truncation after the
    first terminal state, ``V_j = r_j`` (terminal or last) else ``r_j + gamma V_{j+1}``;
 4. the rays of every kept state, rendered in the MuJoCo scene with the robot teleported there
-   (``env.reset(options={"state": s})``, no stepping; :func:`mbb_suite.value.render_observations`).
+   (``env.reset(options={"state": s})``, no stepping; :func:`mbb_suite.envs.observations.render_observations`).
    States the scene finds in contact are dropped from ``observations`` and *recorded*
    (``dropped_trajectory`` / ``dropped_step``, ``metadata.counts.rays_dropped``).
 
@@ -93,7 +93,7 @@ def _init_worker(task_source: str, task_hash: str, parent_pid: int | None = None
 def _solve_chunk(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
     """Solve, label and render the starts ``index`` of the dataset; returns the part's arrays."""
     from mbb_suite.mpc.policy import get_solver
-    from mbb_suite.value import render_observations
+    from mbb_suite.envs.observations import render_observations
 
     task = _WORKER["task"]
     solver = get_solver(task)

@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import atomic_path, interactive
+from mbb_suite._io import atomic_path
+from mbb_suite.envs.observations import render_observations  # noqa: F401  (was defined here)
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
 __all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "default_artifact", "read_metadata", "save_mlp",
@@ -263,24 +263,6 @@ def sample_free_states(task, low: np.ndarray, high: np.ndarray, n: int, seed: in
         out[have:have + len(take)] = take
         have += len(take)
     return out
-
-
-def render_observations(task, states: np.ndarray, progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Full observations for low-dim states: the robot is teleported to each state in the MuJoCo
-    scene (no stepping) and the rays are cast there. Returns ``(obs, kept)``: states the scene finds
-    in contact (possible at the margin of the geometric test) are dropped and reported in ``kept``."""
-    from mbb_suite import envs
-
-    env = envs.make(task)
-    obs, kept = [], []
-    for i, s in enumerate(tqdm(states, desc="render rays", disable=not progress or not interactive(), leave=False)):
-        try:
-            o, _ = env.reset(options={"state": s})
-        except ValueError:
-            continue
-        obs.append(o)
-        kept.append(i)
-    return np.array(obs, dtype=np.float32).reshape(-1, env.task.obs_dim), np.array(kept, dtype=int)
 
 
 # --- local quality: does V^M order nearby states like its reference? ------------------------------

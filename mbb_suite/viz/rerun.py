@@ -69,7 +69,7 @@ from mbb_suite import envs, scene
 from mbb_suite import task as task_lib
 from mbb_suite.envs.base import EVENTS, MBBEnv
 from mbb_suite.experiments.policies import make_policy
-from mbb_suite.viz.episodes import EpisodeRecord, Policy, run_episode
+from mbb_suite.experiments.episodes import EpisodeRecord, Policy, run_episode
 
 __all__ = [
     "EpisodeRecord", "Policy", "TIMELINE", "poses", "run_episode",

@@ -15,7 +15,7 @@ from mbb_suite.experiments.paper.common import (
 def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
     from mbb_suite.experiments.policies import ModelPolicy
     from mbb_suite import envs
-    from mbb_suite.viz.rerun import run_episode
+    from mbb_suite.experiments.episodes import run_episode
 
     policy = ModelPolicy(sorted(cell.glob("seed*"))[0])
     env = envs.make(task)
