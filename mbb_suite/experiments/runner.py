@@ -57,7 +57,7 @@ from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, 
 from mbb_suite.experiments.cell import (RunConfig, _env_id, _make_env, _sha256, build_model, cell_vm_path,  # noqa: F401
                                         check_cell, check_resume, _changed_since, default_vm_path,
                                         hyperparameters, parse_options, protocol_options, task_folder,
-                                        _policy_kwargs, _features, _load_vm)
+                                        _policy_kwargs)
 from mbb_suite.rl import MBBPPO, MBBTD3
 from mbb_suite.rl.common import model_vm  # noqa: F401  (the V^M of a trained model)
 
