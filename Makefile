@@ -9,11 +9,12 @@ export MUJOCO_GL ?= egl
 # Paper targets: `make fig2` runs the paper's budget (300K steps x 5 seeds) into results/;
 # QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
 # WORKERS= override the budget and the parallel cells; RESULTS= the results root. The figures use the v1
-# tasks and the `paper` protocol (the reference code's training machinery): PROTOCOL=fair and V0=1 switch.
+# tasks and the `paper` protocol (the reference code's training machinery): PROTOCOL=fair and V0=1 switch;
+# TASKS=car (comma-separated) runs only those panels of a target with several tasks (fig2, table1, fig4, fig7).
 RESULTS ?= $(if $(QUICK),results/quick,results)
 FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
 	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
-	$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(V0),--v0)
+	$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(V0),--v0) $(if $(TASKS),--tasks $(TASKS))
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)

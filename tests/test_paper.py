@@ -203,3 +203,36 @@ def test_budget_label_counts_the_seeds_a_target_used():
     assert Budget(timesteps=307200).label_for(5) == "budget: 307K steps x 5 seeds; v1 tasks, paper protocol"
     assert Budget(seeds=3, protocol="fair", v0=True).label_for(5) == "budget: 300K steps (paper) x 3 seeds; v0 tasks, fair protocol"
     assert Budget(quick=True).label_for(1).startswith("QUICK")
+    assert Budget(tasks=("car",)).label_for(5).endswith("paper protocol; only car")
+
+
+def test_tasks_runs_only_those_panels_of_a_target(quick, monkeypatch):
+    from mbb_suite._io import UserError
+    from mbb_suite.experiments import runner
+    from mbb_suite.experiments.paper import Budget
+
+    monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
+    sweeps = paper.run_sweeps("fig4", Budget(quick=True, tasks=("car",)), quick, workers=1, progress=False)
+    assert [s.tasks for s in sweeps] == [("car",)]                      # the quadrotor file is skipped
+    (fig2,) = paper.run_sweeps("fig2", Budget(quick=True, tasks=("quadrotor",)), quick, workers=1, progress=False)
+    assert fig2.tasks == ("quadrotor",)                                 # one of a file's tasks
+    with pytest.raises(UserError, match="--tasks trap_goal: fig4 trains only car, quadrotor"):
+        paper.run_sweeps("fig4", Budget(quick=True, tasks=("trap_goal",)), quick, workers=1)
+
+
+def test_tasks_filter_names_the_task_before_v0_and_the_cli_checks_it(capsys):
+    from mbb_suite.experiments.paper import Budget
+    from mbb_suite.experiments.paper.common import _sweeps
+    from mbb_suite.experiments.sweep import load_sweep
+
+    (fig2,) = [load_sweep(p) for p in _sweeps("fig2")]
+    assert Budget(v0=True, tasks=("car",)).apply(fig2).tasks == ("car_v0",)
+    assert Budget().apply(fig2).tasks == fig2.tasks
+    assert cli.main(["figure", "fig4", "--tasks", ",", "--quick"]) == 2
+    assert "--tasks ','" in capsys.readouterr().err
+
+
+def test_make_passes_tasks_to_the_figure_command(tmp_path):
+    out = subprocess.run(["make", "-n", "-C", str(ROOT), "fig4", "TASKS=car", f"RESULTS={tmp_path}"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "--tasks car" in out

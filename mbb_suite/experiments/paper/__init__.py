@@ -81,14 +81,18 @@ def add_figure_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores; 1 runs them in this process)")
     p.add_argument("--protocol", default="paper", help="training machinery: paper (the reference's, default) | fair")
     p.add_argument("--v0", action="store_true", help="the v0 tasks (car_v0, quadrotor_v0, trap_goal_v0)")
+    p.add_argument("--tasks", help="only these of the target's tasks (its panels), comma-separated, e.g. car")
     p.set_defaults(func=_run_figure)
 
 
 def _run_figure(args) -> int:
-    from mbb_suite._io import check_int
+    from mbb_suite._io import UserError, check_int
 
     check_int("--workers", args.workers, 1, optional=True)
-    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0)
+    tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else ()
+    if args.tasks is not None and (not tasks or not all(tasks)):
+        raise UserError(f"--tasks {args.tasks!r}: expected comma-separated task names, e.g. car,quadrotor")
+    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks)
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         png = make_target(name, args.results, budget, args.workers)

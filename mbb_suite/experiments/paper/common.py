@@ -28,6 +28,7 @@ class Budget:
     quick: bool = False
     protocol: str = "paper"      # the training machinery (mbb_suite.rl.protocol): the reference's by default
     v0: bool = False             # the v0 tasks (car_v0, ...) instead of the v1 ones
+    tasks: tuple = ()            # only these of a target's tasks (its panels), e.g. ("car",); () = all
 
     def __post_init__(self) -> None:
         from mbb_suite._io import check_choice, check_int
@@ -36,6 +37,7 @@ class Budget:
         check_int("--timesteps", self.timesteps, 1, optional=True)
         check_int("--seeds", self.seeds, 1, optional=True)
         check_choice("--protocol", self.protocol, tuple(PROTOCOLS))
+        object.__setattr__(self, "tasks", tuple(self.tasks))
 
     @property
     def label(self) -> str:
@@ -45,6 +47,8 @@ class Budget:
         """The budget in words; ``seeds_run`` (the seeds a target actually used) replaces the default
         count, which is the sweep files' (5 for the paper's curves, 1 for fig6)."""
         setting = f"{'v0' if self.v0 else 'v1'} tasks, {self.protocol} protocol"
+        if self.tasks:
+            setting += f"; only {', '.join(self.tasks)}"
         if self.quick:
             return f"QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result; {setting}"
         steps = f"{self.timesteps // 1000}K steps" if self.timesteps else "300K steps (paper)"
@@ -55,8 +59,13 @@ class Budget:
     def apply(self, sweep):
         """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol, v0 tasks)."""
         changes = {"protocol": self.protocol}
+        tasks = sweep.tasks
+        if self.tasks:
+            tasks = tuple(t for t in tasks if _task_name(t) in self.tasks)
         if self.v0:
-            changes["tasks"] = tuple(f"{t}_v0" if isinstance(t, str) else t for t in sweep.tasks)
+            tasks = tuple(f"{t}_v0" if isinstance(t, str) else t for t in tasks)
+        if tasks != sweep.tasks:
+            changes["tasks"] = tasks
         if self.quick:
             ppo = "ppo" in sweep.algos
             changes.update(timesteps=512 if ppo else 2000, seeds=(0,), eval_every=256 if ppo else 1000,
@@ -70,6 +79,11 @@ class Budget:
         return replace(sweep, **changes)
 
 
+def _task_name(entry) -> str:
+    """A sweep's task entry (a name, or ``(name, set)`` for a variant) by its task name."""
+    return entry if isinstance(entry, str) else entry[0]
+
+
 def _sweeps(name: str) -> list[Path]:
     files = sorted(data_dir("baselines").joinpath("sweeps").glob(f"{name}*.toml"))
     if not files:
@@ -81,9 +95,19 @@ def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = N
     """Run the sweep files of ``name`` under ``budget`` into ``results``; returns the applied sweeps."""
     from mbb_suite.experiments.sweep import load_sweep, run_sweep
 
+    files = [(path, load_sweep(path)) for path in _sweeps(name)]
+    if budget.tasks:
+        known = sorted({_task_name(t) for _, s in files for t in s.tasks})
+        unknown = [t for t in budget.tasks if t not in known]
+        if unknown:
+            from mbb_suite._io import UserError
+
+            raise UserError(f"--tasks {','.join(unknown)}: {name} trains only {', '.join(known)}")
     sweeps = []
-    for path in _sweeps(name):
-        sweep = budget.apply(load_sweep(path))
+    for path, sweep in files:
+        sweep = budget.apply(sweep)
+        if not sweep.tasks:      # none of this file's panels were asked for
+            continue
         sweep = replace(sweep, out=str(results / Path(sweep.out).name))
         statuses = run_sweep(sweep, "inline" if workers == 1 else "local", workers, progress=progress)
         failed = [s for s in statuses if s["status"] == "failed"]
