@@ -93,8 +93,10 @@ def _fake_cell(cfg, success):
     with (run_dir / "progress.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, ["timesteps", "episodes", "mean_return", "success_rate"])
         writer.writeheader()
-        writer.writerow({"timesteps": 1024, "episodes": 3, "mean_return": 1000 * success - 400, "success_rate": success})
-    (run_dir / "DONE").write_text("1024\n")
+        writer.writerow({"timesteps": 1024, "episodes": 3, "mean_return": -400.0, "success_rate": 0.0})
+        for t in (2048, 3072):
+            writer.writerow({"timesteps": t, "episodes": 3, "mean_return": 1000 * success - 400, "success_rate": success})
+    (run_dir / "DONE").write_text("3072\n")
 
 
 def test_report_reads_finished_cells_and_says_what_matters(tmp_path):
@@ -113,8 +115,10 @@ def test_report_reads_finished_cells_and_says_what_matters(tmp_path):
     assert rows[("A", "vi-fixed")]["matters"] == "yes" and rows[("A", "vi-fixed")]["compare"] == "S"
     assert rows[("B", "vi-fixed")]["matters"] == "no"
     assert rows[("B", "vi-fixed")]["seeds"] == 4 and rows[("B", "vi-fixed")]["of"] == 5
+    assert rows[("A", "vi-fixed")]["positive_from"] == "2K 2K 2K 2K 2K"      # the first row above 0
+    assert rows[("S", "vi-fixed")]["positive_from"] == "— — — — —"            # never above 0
     text = (tmp_path / "figures" / "ablations.md").read_text()
-    assert "| A |" in text and "4/5" in text
+    assert "| A |" in text and "4/5" in text and "| 2K 2K 2K 2K 2K |" in text
     assert (tmp_path / "figures" / "ablations.png").stat().st_size > 0
     with (tmp_path / "figures" / "ablations.csv").open() as fh:
         assert len(list(csv.DictReader(fh))) == 6

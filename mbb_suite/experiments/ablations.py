@@ -241,11 +241,13 @@ def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: in
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
-def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Final (success, return, trap rate) of the finished seeds, and how many seeds were asked for."""
+def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, list]:
+    """Final (success, return, trap rate) of the finished seeds, how many seeds were asked for, and per
+    finished seed the first step at which the mean return of the last 100 episodes was above 0 (None:
+    never), the paper's "crosses 0 at" reading."""
     from mbb_suite.experiments.curves import read_progress
 
-    success, returns, trap = [], [], []
+    success, returns, trap, crossing = [], [], [], []
     for cfg in cfgs:
         run_dir = cfg.run_dir()
         if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
@@ -254,11 +256,17 @@ def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         success.append(float(rows[-1]["success_rate"]))
         returns.append(float(rows[-1]["mean_return"]))
         trap.append(float(rows[-1].get("trap_rate") or 0.0))
-    return np.array(success), np.array(returns), np.array(trap), len(cfgs)
+        crossing.append(next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None))
+    return np.array(success), np.array(returns), np.array(trap), len(cfgs), crossing
+
+
+def _steps(crossing: list) -> str:
+    """``[212992, None]`` -> ``"213K —"``."""
+    return " ".join("—" if t is None else f"{t / 1000:.0f}K" for t in crossing)
 
 
 FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
-          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "effect", "effect_lo",
+          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from", "effect", "effect_lo",
           "effect_hi", "matters"]
 
 
@@ -281,12 +289,13 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         lo, hi = effect_ci(s_mbb, s_base, rng)
         effects[item.name] = (effect, lo, hi)
         for variant in (base_variant, mbb_variant):
-            success, returns, trap, asked = arms[variant]
+            success, returns, trap, asked, crossing = arms[variant]
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
                    "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
                    "arm": variant, "seeds": len(success), "of": asked,
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
                    "trap_per_seed": " ".join(f"{v:.2f}" for v in trap),
+                   "positive_from": _steps(crossing),
                    "success_iqm": iqm(success) if len(success) else math.nan,
                    "return_iqm": iqm(returns) if len(returns) else math.nan}
             row["success_lo"], row["success_hi"] = bootstrap_ci(success, rng)
@@ -334,22 +343,25 @@ def markdown(study: Study, rows: list[dict]) -> str:
     """One table per group: item, arm rows with IQM success and return, the effect and whether it matters."""
     lines = [f"# Ablation study `{study.name}`", "",
              "IQM over seeds of the final success rate and return (last 100 training episodes) with 95 % "
-             "bootstrap CIs; effect = IQM success (MBB) - IQM success (baseline); *matters*: its CI excludes "
-             "the compared item's effect.", ""]
+             "bootstrap CIs; *return > 0 from*: per seed, the first step at which the mean return of the last 100 "
+             "episodes was above 0 (— never); effect = IQM success (MBB) - IQM success (baseline); *matters*: "
+             "its CI excludes the compared item's effect.", ""]
     for group in study.groups.values():
         group_rows = [r for r in rows if r["group"] == group.name]
         if not group_rows:
             continue
         trap = any(float(v) > 0 for r in group_rows for v in r["trap_per_seed"].split())
         lines += [f"## {group.label}", "", "| item | change | arm | seeds | success per seed | "
-                  + ("trap per seed | " if trap else "") + "IQM success | IQM return | effect | vs | matters |",
-                  "|---|---|---|---|---|" + ("---|" if trap else "") + "---|---|---|---|---|"]
+                  + ("trap per seed | " if trap else "") + "IQM success | IQM return | return > 0 from | effect | vs "
+                  "| matters |",
+                  "|---|---|---|---|---|" + ("---|" if trap else "") + "---|---|---|---|---|---|"]
         for r in group_rows:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
-                         f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {effect} | "
+                         f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {r['positive_from'] or '—'} | "
+                         f"{effect} | "
                          f"{r['compare'] if 'effect' in r else ''} | {r.get('matters', '')} |")
         lines.append("")
     return "\n".join(lines)
