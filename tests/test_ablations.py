@@ -122,6 +122,10 @@ def test_report_reads_finished_cells_and_says_what_matters(tmp_path):
     assert (tmp_path / "figures" / "ablations.png").stat().st_size > 0
     with (tmp_path / "figures" / "ablations.csv").open() as fh:
         assert len(list(csv.DictReader(fh))) == 6
+    # an item's CIs do not depend on the other items: the same with only A finished
+    alone = {(r["item"], r["arm"]): r for r in ablations.report(study, tmp_path, only=["A"])}
+    for key in ("success_lo", "success_hi", "return_lo", "return_hi", "effect_lo", "effect_hi"):
+        assert alone[("A", "vi-fixed")][key] == rows[("A", "vi-fixed")][key], key
 
 
 def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):

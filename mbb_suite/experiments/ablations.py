@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import math
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -275,11 +276,12 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
     returns the rows."""
     table = cells(study, results, quick, timesteps, seeds, only)
-    rng = np.random.default_rng(0)
     rows, effects = [], {}
     for item in study.items:
         if item.name not in table:
             continue
+        # one bootstrap stream per item: its CIs do not depend on which other items have finished
+        rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
         if not any(len(arms[v][0]) for v in arms):
