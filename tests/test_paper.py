@@ -83,7 +83,41 @@ def test_fig3_has_goal_and_trap_rates_and_trajectories(quick):
     assert all(0.0 <= float(r["mean"]) <= 1.0 for r in rows)
     with (quick / "figures" / "fig3_trajectories.csv").open() as fh:
         episodes = list(csv.DictReader(fh))
-    assert len(episodes) == 10 and {e["outcome"] for e in episodes} <= {"goal", "collision", "tilt", "trap", "timeout"}
+    assert {e["outcome"] for e in episodes} <= {"goal", "collision", "tilt", "trap", "timeout"}
+    # one episode of each finished seed's final policy per arm (QUICK: seed 0 only)
+    assert [(e["variant"], e["run_seed"]) for e in episodes] == [("baseline", "0"), ("vi-fixed", "0")]
+
+
+def test_fig3_trajectories_cover_every_finished_seed(quick, tmp_path):
+    import shutil
+
+    from mbb_suite import task as task_lib
+    from mbb_suite.experiments.paper.fig3_trap_goal import _trajectories
+
+    (cell,) = (quick / "runs" / "trap_goal").glob("ppo-baseline-*")
+    copy = tmp_path / cell.name
+    shutil.copytree(cell / "seed0", copy / "seed0")
+    shutil.copytree(cell / "seed0", copy / "seed2")
+    shutil.copytree(cell / "seed0", copy / "seed1")
+    (copy / "seed1" / "DONE").unlink()                     # unfinished: left out
+    runs = _trajectories(copy, task_lib.load("trap_goal"), episodes=2, seed=5)
+    assert [(s, ep.index, ep.seed) for s, ep in runs] == [(0, 0, 5), (0, 1, 6), (2, 0, 5), (2, 1, 6)]
+
+
+def test_arena_draws_the_trap_dashed():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mbb_suite import task as task_lib
+    from mbb_suite.experiments.figures import arena_axes
+
+    for name, dashed in (("trap_goal", 1), ("quadrotor", 0)):
+        fig, ax = plt.subplots()
+        arena_axes(ax, task_lib.load(name))
+        assert sum(p.get_linestyle() == "--" for p in ax.patches) == dashed, name
+        plt.close(fig)
 
 
 def test_table1_has_every_variant_and_task_with_iqm_inside_its_interval(quick):

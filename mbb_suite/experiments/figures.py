@@ -34,6 +34,12 @@ def arena_axes(ax, task: task_lib.Task):
         ax.add_patch(patches.Circle(g.center, g.radius, fill=False, ec="#2a9d3a", lw=2, zorder=4))
     else:
         ax.add_patch(patches.Rectangle(g.low, *(g.high - g.low), fill=False, ec="#2a9d3a", lw=2, zorder=4))
+    if task.trap is not None:
+        t = task.trap
+        trap = (patches.Circle(t.center, t.radius, fill=False, ec="#e377c2", lw=1.5, ls="--", zorder=4)
+                if t.is_disc else
+                patches.Rectangle(t.low, *(t.high - t.low), fill=False, ec="#e377c2", lw=1.5, ls="--", zorder=4))
+        ax.add_patch(trap)
     ax.set_xlim(task.arena_low[0], task.arena_high[0])
     ax.set_ylim(task.arena_low[1], task.arena_high[1])
     ax.set_aspect("equal")

@@ -5,6 +5,7 @@ trajectories of the final policies (``fig3_trajectories.csv``). fig5 reuses thes
 from __future__ import annotations
 
 import time
+from collections import Counter
 from pathlib import Path
 
 from mbb_suite.experiments.paper.common import (
@@ -12,21 +13,32 @@ from mbb_suite.experiments.paper.common import (
 )
 
 
+TRAJECTORY_FIELDS = ["variant", "run_seed", "episode", "seed", "outcome", "steps", "return"]
+
+
 def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
+    """``episodes`` episodes of every finished seed's final policy: ``[(run seed, EpisodeRecord)]``. One
+    seed's policy would hide what the others learned (the trap, for the baseline)."""
     from mbb_suite.experiments.policies import ModelPolicy
     from mbb_suite import envs
     from mbb_suite.experiments.episodes import run_episode
 
-    policy = ModelPolicy(sorted(cell.glob("seed*"))[0])
     env = envs.make(task)
+    out = []
     try:
-        return [run_episode(env, policy, seed=seed + k, index=k) for k in range(episodes)]
+        for run in sorted(cell.glob("seed*"), key=lambda d: int(d.name[4:])):
+            if not (run / "DONE").exists():
+                continue
+            policy = ModelPolicy(run)
+            out += [(int(run.name[4:]), run_episode(env, policy, seed=seed + k, index=k)) for k in range(episodes)]
     finally:
         env.close()
+    return out
 
 
-def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path:
-    """Trap-Goal goal and trap rates vs samples, and ``episodes`` trajectories of each arm's seed-0 policy."""
+def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path:
+    """Trap-Goal goal and trap rates vs samples, and ``episodes`` trajectories of each seed's final policy
+    per arm."""
     from mbb_suite import task as task_lib
     from mbb_suite.experiments.figures import arena_axes, EVENT_COLOURS
 
@@ -49,16 +61,18 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 5) -> Path
     for ax, variant in zip(axes[2:], sweep.variants):
         cell = _cell_dir(sweep, task_name, "ppo", variant, lam)
         arena_axes(ax, task)
-        for ep in _trajectories(cell, task, episodes, seed=30_000):
+        runs = _trajectories(cell, task, episodes, seed=30_000)
+        for run_seed, ep in runs:
             p = task.position(ep.states)
             ax.plot(p[:, 0], p[:, 1], color=EVENT_COLOURS.get(ep.outcome, "#1f77b4"), lw=1.3)
             ax.plot(*p[0], "o", color=EVENT_COLOURS.get(ep.outcome, "#1f77b4"), ms=3)
-            trajectory_rows.append({"variant": variant, "episode": ep.index, "seed": ep.seed, "outcome": ep.outcome,
-                                    "steps": ep.steps, "return": ep.total_reward})
-        ax.set_title(f"{variant}, seed 0: {episodes} episodes\n(blue goal, pink trap, red collision, grey timeout)",
-                     fontsize=8)
-    _write_csv(results / "figures" / "fig3_trajectories.csv", ["variant", "episode", "seed", "outcome", "steps",
-                                                               "return"], trajectory_rows)
+            trajectory_rows.append({"variant": variant, "run_seed": run_seed, "episode": ep.index, "seed": ep.seed,
+                                    "outcome": ep.outcome, "steps": ep.steps, "return": ep.total_reward})
+        outcomes = ", ".join(f"{n} {o}" for o, n in sorted(Counter(ep.outcome for _, ep in runs).items()))
+        ax.set_title(f"{variant}: each seed's final policy ({len({r for r, _ in runs})} x {episodes} episode"
+                     f"{'s' if episodes > 1 else ''})\n{outcomes}\n(blue goal, pink trap, red collision, grey timeout; "
+                     f"dashed: the trap)", fontsize=7.5)
+    _write_csv(results / "figures" / "fig3_trajectories.csv", TRAJECTORY_FIELDS, trajectory_rows)
     title = "Fig. 3: Trap-Goal"
     return _finish(fig, title, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
                    {"trajectories": trajectory_rows})
