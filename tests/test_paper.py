@@ -270,3 +270,16 @@ def test_make_passes_tasks_to_the_figure_command(tmp_path):
     out = subprocess.run(["make", "-n", "-C", str(ROOT), "fig4", "TASKS=car", f"RESULTS={tmp_path}"],
                          capture_output=True, text=True, check=True).stdout
     assert "--tasks car" in out
+
+
+def test_a_figure_title_is_wrapped_to_the_figure_width(tmp_path):
+    import time as _time
+
+    from mbb_suite.experiments.paper import Budget
+    from mbb_suite.experiments.paper.common import _finish, _subplots
+
+    fig, _ = _subplots(1, 1, (6, 4.2))
+    _finish(fig, "Fig. 4: MBB with the TD(λ) return", tmp_path, "one", Budget(tasks=("car",)), [], ["task"],
+            _time.time(), [])
+    lines = fig._suptitle.get_text().splitlines()
+    assert len(lines) == 2 and lines[-1].endswith("only car") and max(map(len, lines)) <= 6 * 14
