@@ -29,17 +29,14 @@ def arena_axes(ax, task: task_lib.Task):
 
     for box in task.obstacles:
         ax.add_patch(patches.Rectangle(box.low, *(box.high - box.low), color="#9c5b3c", zorder=3))
-    g = task.goal
-    if g.is_disc:
-        ax.add_patch(patches.Circle(g.center, g.radius, fill=False, ec="#2a9d3a", lw=2, zorder=4))
-    else:
-        ax.add_patch(patches.Rectangle(g.low, *(g.high - g.low), fill=False, ec="#2a9d3a", lw=2, zorder=4))
+    def outline(region, **style):   # a goal or trap set (disc or box), unfilled
+        style.update(fill=False, zorder=4)
+        return (patches.Circle(region.center, region.radius, **style) if region.is_disc
+                else patches.Rectangle(region.low, *(region.high - region.low), **style))
+
+    ax.add_patch(outline(task.goal, ec="#2a9d3a", lw=2))
     if task.trap is not None:
-        t = task.trap
-        trap = (patches.Circle(t.center, t.radius, fill=False, ec="#e377c2", lw=1.5, ls="--", zorder=4)
-                if t.is_disc else
-                patches.Rectangle(t.low, *(t.high - t.low), fill=False, ec="#e377c2", lw=1.5, ls="--", zorder=4))
-        ax.add_patch(trap)
+        ax.add_patch(outline(task.trap, ec="#e377c2", lw=1.5, ls="--"))
     ax.set_xlim(task.arena_low[0], task.arena_high[0])
     ax.set_ylim(task.arena_low[1], task.arena_high[1])
     ax.set_aspect("equal")

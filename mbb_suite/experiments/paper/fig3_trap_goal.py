@@ -26,11 +26,10 @@ def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
     env = envs.make(task)
     out = []
     try:
-        for run in sorted(cell.glob("seed*"), key=lambda d: int(d.name[4:])):
-            if not (run / "DONE").exists():
-                continue
+        runs = sorted((int(d.name[4:]), d) for d in cell.glob("seed*") if (d / "DONE").exists())
+        for run_seed, run in runs:
             policy = ModelPolicy(run)
-            out += [(int(run.name[4:]), run_episode(env, policy, seed=seed + k, index=k)) for k in range(episodes)]
+            out += [(run_seed, run_episode(env, policy, seed=seed + k, index=k)) for k in range(episodes)]
     finally:
         env.close()
     return out
