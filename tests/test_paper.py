@@ -149,6 +149,20 @@ def test_fig5_has_four_pairs_per_policy_iteration_and_sample_size(quick):
     assert meta["chosen_runs"]["trap"]["run"] != meta["chosen_runs"]["goal"]["run"]
 
 
+def test_fig5_refuses_a_budget_that_stops_before_fig3s_last_snapshot(tmp_path, capsys, monkeypatch):
+    from mbb_suite.experiments.paper import Budget
+    from mbb_suite.experiments.paper.fig5_gradients import check_snapshot_budget
+
+    trained = []
+    monkeypatch.setattr(paper.fig5_gradients, "run_sweeps", lambda *a, **k: trained.append(a))
+    check_snapshot_budget(Budget())                          # 300K: past iteration 200
+    check_snapshot_budget(Budget(timesteps=200 * 1024))
+    assert cli.main(["figure", "fig5", "--timesteps", str(200 * 1024 - 1), "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "iterations 60, 130, 200" in err and "before 200" in err and "204800" in err
+    assert not trained and not (tmp_path / "runs").exists()   # refused before any training
+
+
 def test_fig6_has_advantage_bins_and_a_variance_per_iteration(quick):
     fields, rows = _rows(quick, "fig6")
     assert fields == paper.FIG6_FIELDS

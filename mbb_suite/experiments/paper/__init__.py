@@ -21,7 +21,7 @@ fig3        Trap-Goal goal and trap rates vs samples, baseline vs VI-fixed (lamb
             example trajectories of the final policies
 fig4        TD(lambda) MBB: car VI-fixed and quadrotor MPC-fixed at lambda = 0.95, 0.85 vs baseline
 fig5        cosine similarity of estimated vs full-sample policy gradients over sample sizes 2^7...,
-            Trap-Goal trap- and goal-reaching policies at iterations 20/40/60 (fig3's runs)
+            Trap-Goal trap- and goal-reaching policies at fig3's snapshots (iterations 60/130/200)
 fig6        (a) raw advantage ranges per 10-iteration bin, (b) largest singular value of the
             covariance of 1024 per-sample gradients per iteration, VI-fixed vs ghost baseline
 fig7        TD3 vs MBB-TD3, car and quadrotor

@@ -1,4 +1,4 @@
-"""fig5: gradient correctness. On the Trap-Goal snapshots of fig3's runs (iterations 20/40/60), a
+"""fig5: gradient correctness. On the Trap-Goal snapshots of fig3's runs (its ``snapshot_iterations``), a
 trap- and a goal-reaching policy (``choose_trap_and_goal_runs``) each collect identical samples
 (``collect_samples``); their GAE advantages against V^M and against the ghost V^pi
 (``advantages_on``) give per-minibatch policy gradients, and ``cosine_curves`` compares estimates
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mbb_suite.experiments.paper.common import Budget, _cells_of, _finish, _subplots, run_sweeps
+from mbb_suite.experiments.paper.common import Budget, _cells_of, _finish, _subplots, _sweeps, run_sweeps
 
 
 FIG5_FIELDS = ["policy", "run", "iteration", "train_goal_rate", "train_trap_rate", "sample_goal_rate",
@@ -114,6 +114,25 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
     return out
 
 
+def check_snapshot_budget(budget: Budget) -> None:
+    """Refuse, before any training, a budget whose fig3 runs stop before fig3's last snapshot iteration."""
+    from mbb_suite._io import UserError
+    from mbb_suite.experiments.sweep import load_sweep
+
+    (path,) = _sweeps("fig3")
+    sweep = budget.apply(load_sweep(path))
+    if sweep.timesteps is None:          # the YAML's 300K: past any snapshot fig3.toml keeps
+        return
+    n_steps = (sweep.overrides.get("ppo") or {}).get("n_steps", 1024)
+    last = sweep.timesteps // n_steps
+    late = [k for k in sweep.snapshot_iterations if k > last]
+    if late:
+        need = max(sweep.snapshot_iterations) * n_steps
+        raise UserError(f"fig5 reads fig3's policy snapshots at iterations "
+                        f"{', '.join(map(str, sweep.snapshot_iterations))} ({path.name}); {sweep.timesteps} steps "
+                        f"stop at iteration {last}, before {', '.join(map(str, late))}: use TIMESTEPS >= {need}")
+
+
 def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None, minibatch: int = 64) -> Path:
     """cos(EST, GT) of MBB and baseline gradient estimates on identical samples of fig3's snapshots."""
     from mbb_suite import task as task_lib
@@ -122,6 +141,7 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
     from mbb_suite.rl.gradients import minibatch_gradients, standardise
 
     started = time.time()
+    check_snapshot_budget(budget)
     (sweep,) = run_sweeps("fig3", budget, results, workers)
     (task_name,) = sweep.tasks
     task = task_lib.load(task_name)
