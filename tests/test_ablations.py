@@ -137,3 +137,12 @@ def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert {r["item"] for r in rows} == {i.name for i in study.items}
     assert all(r["seeds"] == "1" for r in rows)
+    # the KL stop's firings are read from each run's model: a count for the PPO items with a KL stop,
+    # nothing for the fair ones (no KL stop) and for TD3
+    items = {i.name: i for i in study.items}
+    for r in rows:
+        item = items[r["item"]]
+        has_stop = (study.groups[item.group].algo == "ppo" and item.protocol == "paper"
+                    and item.options.get("kl_stop") != "none")
+        assert (r["kl_cut_per_seed"].isdigit() if has_stop else r["kl_cut_per_seed"] == ""), (r["item"], r)
+    assert "KL cuts" in (tmp_path / "figures" / "ablations_quick.md").read_text()

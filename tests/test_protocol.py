@@ -92,6 +92,19 @@ def test_kl_stop_skips_the_rest_of_each_epoch():
     assert n_tight["n"] == 1 and tight.epochs_stopped == [10]
 
 
+def test_the_kl_stops_of_a_saved_model_are_read_without_loading_it(tmp_path):
+    from mbb_suite.rl.ppo import MBBPPO
+
+    tight, _, _ = _model("baseline", options={"kl_stop": 1e-12})
+    tight.learn(256)                                     # two updates, each with ten epochs cut short
+    tight.save(tmp_path / "tight.zip")
+    assert MBBPPO.saved_kl_stops(tmp_path / "tight.zip") == [10, 10]
+    free, _, _ = _model("baseline")                      # fair: no KL stop at all
+    free.learn(128)
+    free.save(tmp_path / "free.zip")
+    assert MBBPPO.saved_kl_stops(tmp_path / "free.zip") is None
+
+
 def test_a2c_objective_is_the_score_function():
     one = {"n_steps": 128, "batch_size": 128, "n_epochs": 1}
     clip, _, _ = _model("vi-fixed", overrides=one)

@@ -14,6 +14,9 @@ CI over seeds (2,000 resamples, seeded: the same runs give the same table). The 
 IQM(MBB) - IQM(baseline) of the success rate, its CI from resampling both arms' seeds; the item
 *matters* when that CI excludes the effect of the item it is compared with (``compare``; default the
 group's start for ``add``, the group's full item with the same lambda for ``leave-one-out``).
+The table also says, per seed, when the mean return first rose above 0 and how many epochs the KL
+stop cut short over the run (read from its saved model: 0 means the stop never fired, so the run is
+the same as the run without it).
 
 Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; an item with
 hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own ``item-<name>/``
@@ -242,13 +245,24 @@ def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: in
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
-def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, list]:
-    """Final (success, return, trap rate) of the finished seeds, how many seeds were asked for, and per
-    finished seed the first step at which the mean return of the last 100 episodes was above 0 (None:
-    never), the paper's "crosses 0 at" reading."""
-    from mbb_suite.experiments.curves import read_progress
+@dataclass
+class ArmFinal:
+    """What the report reads of one arm of an item, over its finished seeds."""
+    success: np.ndarray       # final success rate (the last 100 training episodes)
+    returns: np.ndarray       # final mean return
+    trap: np.ndarray          # final trap rate
+    asked: int                # seeds asked for (finished or not)
+    crossing: list            # first step with mean return > 0 (None: never), the paper's "crosses 0 at"
+    kl_cut: list              # epochs the KL stop cut short over training (None: no KL stop in that run)
 
-    success, returns, trap, crossing = [], [], [], []
+
+def final_values(cfgs) -> ArmFinal:
+    """The finished seeds' final values, how many seeds were asked for, when each crossed 0 and how often
+    its KL stop fired."""
+    from mbb_suite.experiments.curves import read_progress
+    from mbb_suite.rl.ppo import MBBPPO
+
+    success, returns, trap, crossing, kl_cut = [], [], [], [], []
     for cfg in cfgs:
         run_dir = cfg.run_dir()
         if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
@@ -258,7 +272,10 @@ def final_values(cfgs) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, list]:
         returns.append(float(rows[-1]["mean_return"]))
         trap.append(float(rows[-1].get("trap_rate") or 0.0))
         crossing.append(next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None))
-    return np.array(success), np.array(returns), np.array(trap), len(cfgs), crossing
+        stops = MBBPPO.saved_kl_stops(run_dir / "model.zip") if (cfg.algo == "ppo" and
+                                                                (run_dir / "model.zip").exists()) else None
+        kl_cut.append(None if stops is None else sum(stops))
+    return ArmFinal(np.array(success), np.array(returns), np.array(trap), len(cfgs), crossing, kl_cut)
 
 
 def _steps(crossing: list) -> str:
@@ -267,7 +284,8 @@ def _steps(crossing: list) -> str:
 
 
 FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
-          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from", "effect", "effect_lo",
+          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from", "kl_cut_per_seed", "effect",
+          "effect_lo",
           "effect_hi", "matters"]
 
 
@@ -284,20 +302,23 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
-        if not any(len(arms[v][0]) for v in arms):
+        if not any(len(arms[v].success) for v in arms):
             continue   # nothing finished yet: not in the table
-        s_base, s_mbb = arms[base_variant][0], arms[mbb_variant][0]
+        s_base, s_mbb = arms[base_variant].success, arms[mbb_variant].success
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
         lo, hi = effect_ci(s_mbb, s_base, rng)
         effects[item.name] = (effect, lo, hi)
         for variant in (base_variant, mbb_variant):
-            success, returns, trap, asked, crossing = arms[variant]
+            arm = arms[variant]
+            success, returns = arm.success, arm.returns
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
                    "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
-                   "arm": variant, "seeds": len(success), "of": asked,
+                   "arm": variant, "seeds": len(success), "of": arm.asked,
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
-                   "trap_per_seed": " ".join(f"{v:.2f}" for v in trap),
-                   "positive_from": _steps(crossing),
+                   "trap_per_seed": " ".join(f"{v:.2f}" for v in arm.trap),
+                   "positive_from": _steps(arm.crossing),
+                   "kl_cut_per_seed": ("" if all(k is None for k in arm.kl_cut)
+                                       else " ".join("—" if k is None else str(k) for k in arm.kl_cut)),
                    "success_iqm": iqm(success) if len(success) else math.nan,
                    "return_iqm": iqm(returns) if len(returns) else math.nan}
             row["success_lo"], row["success_hi"] = bootstrap_ci(success, rng)
@@ -346,24 +367,28 @@ def markdown(study: Study, rows: list[dict]) -> str:
     lines = [f"# Ablation study `{study.name}`", "",
              "IQM over seeds of the final success rate and return (last 100 training episodes) with 95 % "
              "bootstrap CIs; *return > 0 from*: per seed, the first step at which the mean return of the last 100 "
-             "episodes was above 0 (— never); effect = IQM success (MBB) - IQM success (baseline); *matters*: "
-             "its CI excludes the compared item's effect.", ""]
+             "episodes was above 0 (— never); *KL cuts*: per seed, the epochs that the KL stop cut short over "
+             "the whole run (0: it never fired, so the run is the one without it); effect = IQM success (MBB) - "
+             "IQM success (baseline); *matters*: its CI excludes the compared item's effect.", ""]
     for group in study.groups.values():
         group_rows = [r for r in rows if r["group"] == group.name]
         if not group_rows:
             continue
         trap = any(float(v) > 0 for r in group_rows for v in r["trap_per_seed"].split())
+        kl = any(r["kl_cut_per_seed"] for r in group_rows)
         lines += [f"## {group.label}", "", "| item | change | arm | seeds | success per seed | "
-                  + ("trap per seed | " if trap else "") + "IQM success | IQM return | return > 0 from | effect | vs "
-                  "| matters |",
-                  "|---|---|---|---|---|" + ("---|" if trap else "") + "---|---|---|---|---|---|"]
+                  + ("trap per seed | " if trap else "") + "IQM success | IQM return | return > 0 from | "
+                  + ("KL cuts | " if kl else "") + "effect | vs | matters |",
+                  "|---|---|---|---|---|" + ("---|" if trap else "") + "---|---|---|" + ("---|" if kl else "")
+                  + "---|---|---|"]
         for r in group_rows:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
+            cuts = f"{r['kl_cut_per_seed'] or '—'} | " if kl else ""
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
                          f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {r['positive_from'] or '—'} | "
-                         f"{effect} | "
+                         f"{cuts}{effect} | "
                          f"{r['compare'] if 'effect' in r else ''} | {r.get('matters', '')} |")
         lines.append("")
     return "\n".join(lines)

@@ -198,6 +198,20 @@ class MBBPPO(PPO):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "batch_hooks", "ghost_optimizer", "_ghost_rng", "_cut_pending"]
 
+    @staticmethod
+    def saved_kl_stops(path) -> list[int] | None:
+        """Per update, the epochs the KL stop cut short in the model saved at ``path`` (read from the zip's
+        data, without loading the networks); None when that model has no KL stop."""
+        import zipfile
+
+        from stable_baselines3.common.save_util import json_to_data
+
+        with zipfile.ZipFile(path) as archive:
+            data = json_to_data(archive.read("data").decode())
+        if data.get("kl_stop") is None:
+            return None
+        return [int(k) for k in data.get("epochs_stopped", [])]
+
     @property
     def ghost(self) -> torch.nn.Module | None:
         return getattr(getattr(self, "policy", None), "ghost", None)   # no policy yet while SB3 loads
