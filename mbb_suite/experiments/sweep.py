@@ -63,7 +63,7 @@ class Sweep:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
         cells = []
         for entry in self.tasks:
-            task, task_set = (entry, ()) if isinstance(entry, str) else (entry[0], tuple(entry[1]))
+            task, task_set = task_entry(entry)
             for algo in self.algos:
                 for variant in self.variants:
                     if algo == "td3" and variant.endswith("-update"):
@@ -83,6 +83,11 @@ class Sweep:
                                                    protocol_options=dict(self.protocol_options),
                                                    overrides=dict(self.overrides.get(algo, {}))))
         return cells
+
+
+def task_entry(entry) -> tuple[str, tuple[str, ...]]:
+    """A sweep's task entry (a name or path, or a ``(task, overrides)`` variant) as ``(task, overrides)``."""
+    return (entry, ()) if isinstance(entry, str) else (entry[0], tuple(entry[1]))
 
 
 def _task_entries(r: _Reader) -> tuple:

@@ -81,8 +81,10 @@ class Budget:
 
 
 def _task_name(entry) -> str:
-    """A sweep's task entry (a name, or ``(name, set)`` for a variant) by its task name."""
-    return entry if isinstance(entry, str) else entry[0]
+    """A sweep's task entry by its task name (a variant's base task)."""
+    from mbb_suite.experiments.sweep import task_entry
+
+    return task_entry(entry)[0]
 
 
 def _sweeps(name: str) -> list[Path]:
