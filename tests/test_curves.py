@@ -33,3 +33,16 @@ def test_curves_average_over_seeds_and_truncate_to_the_shortest(tmp_path):
     assert len(rows) == 6 and {r["cell"] for r in rows} == {"VI-fixed", "baseline"}
     vi = [r for r in rows if r["cell"] == "VI-fixed"]
     assert float(vi[1]["mean"]) == -200 and float(vi[1]["std"]) == 100 and vi[1]["seeds"] == "2"
+
+
+def test_a_long_title_is_wrapped_to_the_axes(tmp_path, monkeypatch):
+    from mbb_suite.experiments import figures
+
+    saved = []
+    real = figures.save_figure
+    monkeypatch.setattr(figures, "save_figure", lambda fig, out: saved.append(fig) or real(fig, out))
+    cell = _fake_cell(tmp_path, "ppo-baseline-lam1", [[-400, -400]])
+    title = "Quadrotor-v1, paper protocol, PPO lambda 0.95, 300K x 5 seeds (Qfull): a title longer than the axes"
+    plot_cells({"baseline": cell}, tmp_path / "curve.png", title=title)
+    lines = saved[0].axes[0].get_title().splitlines()
+    assert len(lines) == 2 and " ".join(lines) == title and max(map(len, lines)) <= 6.4 * 0.8 * 14 * 0.9

@@ -69,7 +69,7 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mbb_suite.experiments.figures import save_figure
+    from mbb_suite.experiments.figures import save_figure, wrap_title
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -80,7 +80,7 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
         table += [(label, int(s), float(m), float(d), n) for s, m, d in zip(steps, mean, std)]
     ax.set_xlabel("training samples (x1000)")
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    ax.set_title(wrap_title(title, 6.4 * 0.8, fontsize=10), fontsize=10)   # the axes' width, not the figure's
     ax.grid(alpha=0.3)
     ax.legend()
     save_figure(fig, out)

@@ -12,6 +12,13 @@ from mbb_suite import task as task_lib
 EVENT_COLOURS = {"goal": "#1f77b4", "collision": "#d62728", "timeout": "#7f7f7f", "tilt": "#ff7f0e", "trap": "#e377c2"}
 
 
+def wrap_title(text: str, width_inches: float, fontsize: float = 9) -> str:
+    """``text`` wrapped to a figure (or axes) ``width_inches`` wide: about 14 characters per inch at 9 pt."""
+    import textwrap
+
+    return textwrap.fill(text, max(40, int(width_inches * 14 * 9 / fontsize)))
+
+
 def save_figure(fig, out: "str | Path") -> Path:
     """Write a matplotlib figure to ``out`` (folders created) and close it."""
     import matplotlib.pyplot as plt

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import textwrap
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -169,12 +168,12 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
             cells: list[str], extra: dict | None = None) -> Path:
     """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json."""
     from mbb_suite._io import write_text
-    from mbb_suite.experiments.figures import save_figure
+    from mbb_suite.experiments.figures import save_figure, wrap_title
 
     seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
     label = budget.label_for(seeds_run)
-    # wrapped to the figure's width (about 14 characters per inch at 9 pt): one panel must show it all
-    fig.suptitle(textwrap.fill(f"{title} — {label}", max(40, int(fig.get_figwidth() * 14))), fontsize=9)
+    # wrapped to the figure's width: one panel must show it all
+    fig.suptitle(wrap_title(f"{title} — {label}", fig.get_figwidth()), fontsize=9)
     png = save_figure(fig, out_dir / f"{name}.png")
     _write_csv(out_dir / f"{name}.csv", fields, rows)
     meta = {"target": name, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
