@@ -60,5 +60,7 @@ def fig6(results: Path, budget: Budget, workers=None, bin_iterations: int = 10, 
              title="(b) policy-gradient variance")
     ax_b.legend(fontsize=8)
     ax_b.grid(alpha=0.3)
-    title = f"Fig. 6: car VI-fixed λ = 1 ({cfg.run_dir()})"
+    run = cfg.run_dir()
+    shown = run.relative_to(results) if run.is_relative_to(Path(results)) else run   # no machine paths in the title
+    title = f"Fig. 6: car VI-fixed λ = 1 ({shown})"
     return _finish(fig, title, results / "figures", "fig6", budget, rows, FIG6_FIELDS, started, _cells_of([sweep]))
