@@ -1,13 +1,17 @@
 """The ablation study: its file, its cells, its statistics and the whole pipeline at the quick budget."""
 
 import csv
+import json
 import math
+import shutil
 
 import numpy as np
 import pytest
 
 from mbb_suite import cli
 from mbb_suite.experiments import ablations
+from mbb_suite._io import UserError
+from mbb_suite.experiments import cell as cell_lib
 from mbb_suite.paths import data_dir
 from mbb_suite.task import TaskError
 
@@ -87,9 +91,21 @@ def test_iqm_and_bootstrap():
     assert all(math.isnan(v) for v in ablations.bootstrap_ci(np.array([0.5]), rng))
 
 
-def _fake_cell(cfg, success):
+def _fake_config(cfg) -> dict:
+    """The identity fields of the config.json that ``runner.train`` writes for ``cfg``."""
+    task = cfg.load_task()
+    hyper = {**cell_lib.hyperparameters(cfg.algo, cell_lib._env_id(task)), **cfg.overrides}
+    vm = cell_lib.cell_vm_path(cfg, task, hyper["gamma"])
+    return {"run": {"algo": cfg.algo, "variant": cfg.variant}, "task_hash": task.hash, "total_timesteps": int(cfg.timesteps), "hyperparameters": hyper,
+            "protocol": {"resolved": cell_lib.protocol_options(cfg, task)},
+            "vm": {"path": vm, "sha256": cell_lib._sha256(vm)} if vm else None}
+
+
+def _fake_cell(cfg, success, config=False):
     run_dir = cfg.run_dir()
     run_dir.mkdir(parents=True)
+    if config:
+        (run_dir / "config.json").write_text(json.dumps(_fake_config(cfg), default=str))
     with (run_dir / "progress.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, ["timesteps", "episodes", "mean_return", "success_rate"])
         writer.writeheader()
@@ -146,3 +162,81 @@ def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
                     and item.options.get("kl_stop") != "none")
         assert (r["kl_cut_per_seed"].isdigit() if has_stop else r["kl_cut_per_seed"] == ""), (r["item"], r)
     assert "KL cuts" in (tmp_path / "figures" / "ablations_quick.md").read_text()
+    # every finished seed is in the ledger under its run's recorded identity; without the cells the
+    # report gives the same table from it (the identities of real config.json files match)
+    ledger = ablations.read_ledger(tmp_path / "figures" / "ablations_quick_seeds.csv")
+    unique = {str(c.run_dir()) for per in ablations.cells(study, tmp_path, quick=True).values()
+              for cfgs in per.values() for c in cfgs}
+    assert len(ledger) == len(unique)
+    shutil.rmtree(tmp_path / "ablations" / "quick")
+    before = {(r["item"], r["arm"]): r for r in rows}
+    after = {(r["item"], r["arm"]): {k: (str(v) if not isinstance(v, float) else f"{v:.4f}") for k, v in r.items()}
+             for r in ablations.report(study, tmp_path, quick=True)}
+    for key, row in before.items():
+        for field in ("success_per_seed", "positive_from", "kl_cut_per_seed", "success_iqm", "return_iqm", "effect"):
+            assert row[field] == after[key].get(field, ""), (key, field)
+        assert after[key]["archived"] == "1"
+
+
+NUMBERS = ("success_iqm", "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "effect", "effect_lo",
+           "effect_hi")
+
+
+def _same_table(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        for field in ("success_per_seed", "trap_per_seed", "positive_from", "kl_cut_per_seed", "seeds", "matters"):
+            assert a[key].get(field) == b[key].get(field), (key, field)
+        for field in NUMBERS:
+            if field in a[key]:
+                assert a[key][field] == pytest.approx(b[key][field], nan_ok=True), (key, field)
+
+
+def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text(SMALL)
+    study = ablations.load_study(path)
+    results = tmp_path / "results"
+    table = ablations.cells(study, results, only=("S", "A"))
+    finals = {("S", "baseline"): [0.0] * 5, ("S", "vi-fixed"): [0.0, 0.0, 0.1, 0.0, 0.0],
+              ("A", "baseline"): [0.0, 0.2, 0.0, 0.0, 0.0], ("A", "vi-fixed"): [0.9, 0.8, 0.95, 0.7, 0.85]}
+    for (item, arm), values in finals.items():
+        for cfg, value in zip(table[item][arm], values):
+            _fake_cell(cfg, value, config=True)
+    first = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
+    ledger_path = results / "figures" / "ablations_seeds.csv"
+    assert len(ablations.read_ledger(ledger_path)) == 20          # one row per finished seed
+    assert all(r["archived"] == 0 for r in first.values())
+
+    # the cells of S and of A's MBB arm are lost: the report reads them from the ledger, unchanged
+    for cells in (table["S"]["baseline"], table["S"]["vi-fixed"], table["A"]["vi-fixed"]):
+        shutil.rmtree(cells[0].run_dir().parent)                 # the cell's folder, every seed
+    assert not table["A"]["vi-fixed"][0].run_dir().exists() and table["A"]["baseline"][0].run_dir().exists()
+    again = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
+    _same_table(first, again)
+    assert again[("S", "baseline")]["archived"] == 5 and again[("A", "vi-fixed")]["archived"] == 5
+    assert "5/5 (5 archived)" in (results / "figures" / "ablations.md").read_text()
+    assert len(ablations.read_ledger(ledger_path)) == 20          # rewritten: nothing lost
+
+    # another machine, no cells at all: the shipped ledger alone gives the same table
+    other = tmp_path / "elsewhere"
+    alone = {(r["item"], r["arm"]): r for r in ablations.report(study, other, ledgers=[ledger_path])}
+    _same_table(first, alone)
+    assert len(ablations.read_ledger(other / "figures" / "ablations_seeds.csv")) == 20
+
+    # a cell whose settings changed (here the budget) has another identity: its archived seeds are not used
+    assert ablations.report(study, tmp_path / "third", timesteps=2048, ledgers=[ledger_path]) == []
+
+
+def test_a_bad_ledger_names_the_file_and_line(tmp_path, capsys):
+    bad = tmp_path / "ledger.csv"
+    bad.write_text("cell,identity,success\n")
+    with pytest.raises(UserError, match="missing column.*return"):
+        ablations.read_ledger(bad)
+    bad.write_text(",".join(ablations.LEDGER_FIELDS) + "\ncar/x/seed0,abc,0.5,-400,0,,\ncar/x/seed1,abc,half,1,0,,\n")
+    with pytest.raises(UserError, match="line 3"):
+        ablations.read_ledger(bad)
+    with pytest.raises(UserError, match="no such file"):
+        ablations.read_ledger(tmp_path / "missing.csv")
+    assert cli.main(["ablations", "--report", "--results", str(tmp_path), "--ledger", str(tmp_path / "missing.csv")]) != 0
+    assert "--ledger: no such file" in capsys.readouterr().err

@@ -245,6 +245,17 @@ def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: in
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
+@dataclass(frozen=True)
+class SeedResult:
+    """What the report reads of one finished seed: its final values, when its mean return first rose
+    above 0 (None: never) and how many epochs its KL stop cut short (None: no KL stop in that run)."""
+    success: float
+    returns: float
+    trap: float
+    crossing: "int | None"
+    kl_cut: "int | None"
+
+
 @dataclass
 class ArmFinal:
     """What the report reads of one arm of an item, over its finished seeds."""
@@ -254,28 +265,106 @@ class ArmFinal:
     asked: int                # seeds asked for (finished or not)
     crossing: list            # first step with mean return > 0 (None: never), the paper's "crosses 0 at"
     kl_cut: list              # epochs the KL stop cut short over training (None: no KL stop in that run)
+    archived: int = 0         # seeds read from the ledger (their cells are not on disk)
 
 
-def final_values(cfgs) -> ArmFinal:
-    """The finished seeds' final values, how many seeds were asked for, when each crossed 0 and how often
-    its KL stop fired."""
+def seed_result(cfg) -> "SeedResult | None":
+    """The finished cell's :class:`SeedResult`, None while it is not finished (or has no progress row)."""
     from mbb_suite.experiments.curves import read_progress
     from mbb_suite.rl.ppo import MBBPPO
 
-    success, returns, trap, crossing, kl_cut = [], [], [], [], []
+    run_dir = cfg.run_dir()
+    if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
+        return None
+    rows = read_progress(run_dir / "progress.csv")
+    stops = (MBBPPO.saved_kl_stops(run_dir / "model.zip")
+             if cfg.algo == "ppo" and (run_dir / "model.zip").exists() else None)
+    return SeedResult(float(rows[-1]["success_rate"]), float(rows[-1]["mean_return"]),
+                      float(rows[-1].get("trap_rate") or 0.0),
+                      next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None),
+                      None if stops is None else int(sum(stops)))
+
+
+def final_values(cfgs, root: "str | Path | None" = None, ledger: "dict | None" = None,
+                 record: "dict | None" = None) -> ArmFinal:
+    """The finished seeds' final values, how many seeds were asked for, when each crossed 0 and how often
+    its KL stop fired. A seed whose cell is not finished on disk is read from ``ledger`` (see
+    :func:`read_ledger`; keyed by the cell's folder below ``root`` and :func:`cell_identity`) when it is
+    there; every seed finished on disk is added to ``record`` under the same key."""
+    from mbb_suite.experiments.cell import cell_identity, recorded_identity
+
+    results, archived = [], 0
     for cfg in cfgs:
-        run_dir = cfg.run_dir()
-        if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
-            continue   # not finished (or too short for a progress row): counted in "seeds n/of"
-        rows = read_progress(run_dir / "progress.csv")
-        success.append(float(rows[-1]["success_rate"]))
-        returns.append(float(rows[-1]["mean_return"]))
-        trap.append(float(rows[-1].get("trap_rate") or 0.0))
-        crossing.append(next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None))
-        stops = MBBPPO.saved_kl_stops(run_dir / "model.zip") if (cfg.algo == "ppo" and
-                                                                (run_dir / "model.zip").exists()) else None
-        kl_cut.append(None if stops is None else sum(stops))
-    return ArmFinal(np.array(success), np.array(returns), np.array(trap), len(cfgs), crossing, kl_cut)
+        result = seed_result(cfg)
+        if result is not None:
+            if record is not None and root is not None:
+                identity = recorded_identity(cfg.run_dir())
+                if identity:
+                    record[(_ledger_cell(cfg, root), identity)] = result
+        elif ledger and root is not None:
+            result = ledger.get((_ledger_cell(cfg, root), cell_identity(cfg)))
+            archived += result is not None
+        if result is not None:
+            results.append(result)   # otherwise not finished: counted in "seeds n/of"
+    return ArmFinal(np.array([r.success for r in results]), np.array([r.returns for r in results]),
+                    np.array([r.trap for r in results]), len(cfgs), [r.crossing for r in results],
+                    [r.kl_cut for r in results], archived)
+
+
+# -- the per-seed ledger: the study's finished seeds, kept when their cells are not ---------------------
+# Each report writes RESULTS/figures/ablations_seeds.csv: one row per finished seed, keyed by the cell's
+# folder below the cells root and its identity (a digest of the resolved task, the V^M's bytes, the budget,
+# the hyper-parameters and the protocol options: cell.cell_identity). A later report, on this or another
+# machine, reads the seeds it cannot find on disk from it (and from any --ledger file), so a table
+# survives the loss or deletion of its cells and a new item can be compared with an archived one.
+# A cell whose settings changed has another identity: its archived seeds are not used.
+LEDGER_FIELDS = ["cell", "identity", "success", "return", "trap", "positive_from", "kl_cuts"]
+
+
+def _ledger_cell(cfg, root: "str | Path") -> str:
+    return cfg.run_dir().relative_to(Path(root)).as_posix()
+
+
+def _optional_int(text: str) -> "int | None":
+    return None if text == "" else int(text)
+
+
+def read_ledger(path: "str | Path") -> dict:
+    """``{(cell, identity): SeedResult}`` of a ledger file; a bad file raises ``UserError`` naming the
+    file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"ledger {path}: no such file")
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [f for f in LEDGER_FIELDS if f not in (reader.fieldnames or [])]
+        if missing:
+            raise UserError(f"ledger {path}: missing column(s) {', '.join(missing)} (expected {LEDGER_FIELDS})")
+        entries = {}
+        for line, row in enumerate(reader, start=2):
+            try:
+                entries[(row["cell"], row["identity"])] = SeedResult(
+                    float(row["success"]), float(row["return"]), float(row["trap"]),
+                    _optional_int(row["positive_from"]), _optional_int(row["kl_cuts"]))
+            except (TypeError, ValueError) as exc:
+                raise UserError(f"ledger {path}, line {line}: {exc}") from None
+    return entries
+
+
+def write_ledger(path: "str | Path", entries: dict) -> Path:
+    """Write ``entries`` (as :func:`read_ledger` returns them) sorted by cell, atomically."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(LEDGER_FIELDS)
+    for (cell, identity), r in sorted(entries.items()):
+        writer.writerow([cell, identity, repr(r.success), repr(r.returns), repr(r.trap),
+                         "" if r.crossing is None else r.crossing, "" if r.kl_cut is None else r.kl_cut])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text(path, buffer.getvalue())
+    return path
 
 
 def _steps(crossing: list) -> str:
@@ -286,14 +375,25 @@ def _steps(crossing: list) -> str:
 FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
           "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from", "kl_cut_per_seed", "effect",
           "effect_lo",
-          "effect_hi", "matters"]
+          "effect_hi", "matters", "archived"]
 
 
-def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None) -> list[dict]:
+def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None,
+           ledgers=()) -> list[dict]:
     """The study's table (one row per item and arm, the effect on the MBB arm's row; items with no
     finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
-    returns the rows."""
+    returns the rows. Seeds not finished on disk are read from the ledger
+    ``RESULTS/figures/ablations[_quick]_seeds.csv`` and the ``ledgers`` files where they are there;
+    the ledger is then rewritten with every seed it held plus those finished on disk."""
     table = cells(study, results, quick, timesteps, seeds, only)
+    figures = Path(results) / "figures"
+    stem = "ablations_quick" if quick else "ablations"
+    root = Path(results) / "ablations" / ("quick" if quick else "runs")
+    own = figures / f"{stem}_seeds.csv"
+    ledger = {}
+    for path in ([own] if own.exists() else []) + [Path(p) for p in ledgers]:
+        ledger.update(read_ledger(path))
+    record = dict(ledger)
     rows, effects = [], {}
     for item in study.items:
         if item.name not in table:
@@ -301,7 +401,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         # one bootstrap stream per item: its CIs do not depend on which other items have finished
         rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
-        arms = {v: final_values(table[item.name][v]) for v in (base_variant, mbb_variant)}
+        arms = {v: final_values(table[item.name][v], root, ledger, record) for v in (base_variant, mbb_variant)}
         if not any(len(arms[v].success) for v in arms):
             continue   # nothing finished yet: not in the table
         s_base, s_mbb = arms[base_variant].success, arms[mbb_variant].success
@@ -313,7 +413,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             success, returns = arm.success, arm.returns
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
                    "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
-                   "arm": variant, "seeds": len(success), "of": arm.asked,
+                   "arm": variant, "seeds": len(success), "of": arm.asked, "archived": arm.archived,
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
                    "trap_per_seed": " ".join(f"{v:.2f}" for v in arm.trap),
                    "positive_from": _steps(arm.crossing),
@@ -334,9 +434,8 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             row["matters"] = "?"
         else:
             row["matters"] = "yes" if not row["effect_lo"] <= reference <= row["effect_hi"] else "no"
-    figures = Path(results) / "figures"
-    stem = "ablations_quick" if quick else "ablations"
     _write_csv(figures / f"{stem}.csv", rows)
+    write_ledger(own, record)
     write_text(figures / f"{stem}.md", markdown(study, rows))
     plot(study, rows, figures / f"{stem}.png")
     return rows
@@ -368,7 +467,8 @@ def markdown(study: Study, rows: list[dict]) -> str:
              "IQM over seeds of the final success rate and return (last 100 training episodes) with 95 % "
              "bootstrap CIs; *return > 0 from*: per seed, the first step at which the mean return of the last 100 "
              "episodes was above 0 (— never); *KL cuts*: per seed, the epochs that the KL stop cut short over "
-             "the whole run (0: it never fired, so the run is the one without it); effect = IQM success (MBB) - "
+             "the whole run (0: it never fired, so the run is the one without it); *seeds*: finished of asked "
+             "(*archived*: read from the per-seed ledger, their cells not on disk); effect = IQM success (MBB) - "
              "IQM success (baseline); *matters*: its CI excludes the compared item's effect.", ""]
     for group in study.groups.values():
         group_rows = [r for r in rows if r["group"] == group.name]
@@ -385,7 +485,8 @@ def markdown(study: Study, rows: list[dict]) -> str:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             cuts = f"{r['kl_cut_per_seed'] or '—'} | " if kl else ""
-            lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']} | "
+            archived = f" ({r['archived']} archived)" if r.get("archived") else ""
+            lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']}{archived} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
                          f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {r['positive_from'] or '—'} | "
                          f"{cuts}{effect} | "
@@ -438,6 +539,10 @@ def add_ablations_parser(subparsers) -> None:
     p.add_argument("--seeds", type=int, help="the first N seeds of the study")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--report", action="store_true", help="only write the table from the finished cells")
+    p.add_argument("--ledger", action="append", default=[], metavar="FILE",
+                   help="a per-seed ledger (e.g. docs/img/ablations/ablations_seeds.csv) to read the seeds "
+                        "whose cells are not on disk from (repeatable; RESULTS/figures/ablations_seeds.csv "
+                        "is always read)")
     p.set_defaults(func=_run_ablations)
 
 
@@ -457,7 +562,11 @@ def _run_ablations(args) -> int:
         failed = [s for s in statuses if s["status"] == "failed"]
         for s in failed:
             print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")
-    rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only)
+    for path in args.ledger:
+        if not Path(path).is_file():
+            raise UserError(f"--ledger: no such file {path}")
+    rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
+                  ledgers=args.ledger)
     stem = "ablations_quick" if args.quick else "ablations"
     print(f"wrote {Path(args.results) / 'figures' / stem}.csv/.md/.png ({len(rows)} rows)")
     return 0

@@ -199,6 +199,40 @@ def check_resume(run_dir: Path, task: task_lib.Task, vm_path: "str | None") -> N
                             f"it, use another --out, or delete {run_dir} to restart the cell")
 
 
+def _identity_digest(task_hash: str, vm_sha256: "str | None", total: int, hyper: dict, resolved: dict,
+                     algo: str, variant: str) -> str:
+    relevant = protocol_lib.relevant_options(algo, variant)   # as the cell's folder name: shared cells alike
+    fields = {"task_hash": task_hash, "vm_sha256": vm_sha256 or "", "total_timesteps": int(total),
+              "hyperparameters": hyper, "protocol": {k: v for k, v in resolved.items() if k in relevant}}
+    text = json.dumps(json.loads(json.dumps(fields, default=str)), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def cell_identity(cfg: RunConfig) -> str:
+    """A digest of everything a cell's training depends on beyond its folder's name: the resolved task
+    (its hash), the V^M artifact's bytes, the budget, the hyper-parameters with the cell's overrides and
+    the resolved protocol options that can change this arm (those its folder name counts). Two cells with the same folder name and identity train alike; the
+    ablation study's per-seed ledger keys its archived results by both."""
+    task = cfg.load_task()
+    hyper = {**hyperparameters(cfg.algo, _env_id(task)), **cfg.overrides}
+    total = int(cfg.timesteps or hyper["n_timesteps"])
+    vm_path = cell_vm_path(cfg, task, hyper["gamma"])
+    return _identity_digest(task.hash, _sha256(Path(vm_path)) if vm_path else None, total, hyper,
+                            protocol_options(cfg, task), cfg.algo, cfg.variant)
+
+
+def recorded_identity(run_dir: "str | Path") -> "str | None":
+    """:func:`cell_identity` of the run in ``run_dir``, from its ``config.json`` (None without one)."""
+    try:
+        config = json.loads((Path(run_dir) / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return _identity_digest(config.get("task_hash", ""), (config.get("vm") or {}).get("sha256"),
+                            config.get("total_timesteps", 0), config.get("hyperparameters", {}),
+                            (config.get("protocol") or {}).get("resolved", {}),
+                            config.get("run", {}).get("algo", "ppo"), config.get("run", {}).get("variant", "baseline"))
+
+
 def protocol_options(cfg: RunConfig, task: task_lib.Task) -> dict:
     """The cell's resolved protocol options (:func:`mbb_suite.rl.protocol.resolve`)."""
     return protocol_lib.resolve(cfg.protocol, cfg.protocol_options, task)

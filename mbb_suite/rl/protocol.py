@@ -122,12 +122,19 @@ def effective(protocol: str, options: dict, algo: str = "ppo", variant: str = "b
     """The options that change this arm's training: those relevant to ``algo``/``variant`` (``vm_source``
     only for MBB arms, ``vf_coef`` not for a frozen V^M) whose value differs from the protocol's own."""
     check(protocol, options)
+    relevant = relevant_options(algo, variant)
+    return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
+
+
+def relevant_options(algo: str, variant: str) -> set:
+    """The options that can change the training of an ``algo``/``variant`` arm (``vm_source`` only for
+    MBB arms, ``vf_coef`` not for a frozen V^M)."""
     relevant = set(RELEVANT[algo])
     if variant == "baseline":
         relevant.discard("vm_source")
     if variant.endswith("-fixed"):
         relevant.discard("vf_coef")   # the value loss of a frozen V^M moves nothing
-    return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
+    return relevant
 
 
 def reference_vm(task, variant: str, algo: str = "ppo", source: str = "reference") -> "str | None":
