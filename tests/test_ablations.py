@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from mbb_suite import cli
-from mbb_suite.experiments import ablations
 from mbb_suite._io import UserError
+from mbb_suite.experiments import ablations
 from mbb_suite.experiments import cell as cell_lib
+from mbb_suite.experiments import ledger as ledger_lib
 from mbb_suite.paths import data_dir
 from mbb_suite.task import TaskError
 
@@ -233,7 +234,7 @@ def test_a_bad_ledger_names_the_file_and_line(tmp_path, capsys):
     bad.write_text("cell,identity,success\n")
     with pytest.raises(UserError, match="missing column.*return"):
         ablations.read_ledger(bad)
-    bad.write_text(",".join(ablations.LEDGER_FIELDS) + "\ncar/x/seed0,abc,0.5,-400,0,,\ncar/x/seed1,abc,half,1,0,,\n")
+    bad.write_text(",".join(ledger_lib.LEDGER_FIELDS) + "\ncar/x/seed0,abc,0.5,-400,0,,\ncar/x/seed1,abc,half,1,0,,\n")
     with pytest.raises(UserError, match="line 3"):
         ablations.read_ledger(bad)
     with pytest.raises(UserError, match="no such file"):

@@ -21,7 +21,8 @@ the same as the run without it).
 Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; an item with
 hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own ``item-<name>/``
 folder; finished cells are skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
-only reads what has finished (an item with missing seeds says so). ``--quick``: one seed, 512 PPO
+only reads what has finished (an item with missing seeds says so); seeds whose cells are gone are read
+from the per-seed ledger (:mod:`mbb_suite.experiments.ledger`) that every report rewrites. ``--quick``: one seed, 512 PPO
 steps in 256-step iterations (TD3: 2,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
 the whole pipeline in a few minutes.
 """
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite._io import UserError, check_int, write_text
+from mbb_suite.experiments.ledger import ledger_cell, read_ledger, seed_result, write_ledger
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
@@ -245,17 +247,6 @@ def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: in
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
-@dataclass(frozen=True)
-class SeedResult:
-    """What the report reads of one finished seed: its final values, when its mean return first rose
-    above 0 (None: never) and how many epochs its KL stop cut short (None: no KL stop in that run)."""
-    success: float
-    returns: float
-    trap: float
-    crossing: "int | None"
-    kl_cut: "int | None"
-
-
 @dataclass
 class ArmFinal:
     """What the report reads of one arm of an item, over its finished seeds."""
@@ -266,23 +257,6 @@ class ArmFinal:
     crossing: list            # first step with mean return > 0 (None: never), the paper's "crosses 0 at"
     kl_cut: list              # epochs the KL stop cut short over training (None: no KL stop in that run)
     archived: int = 0         # seeds read from the ledger (their cells are not on disk)
-
-
-def seed_result(cfg) -> "SeedResult | None":
-    """The finished cell's :class:`SeedResult`, None while it is not finished (or has no progress row)."""
-    from mbb_suite.experiments.curves import read_progress
-    from mbb_suite.rl.ppo import MBBPPO
-
-    run_dir = cfg.run_dir()
-    if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
-        return None
-    rows = read_progress(run_dir / "progress.csv")
-    stops = (MBBPPO.saved_kl_stops(run_dir / "model.zip")
-             if cfg.algo == "ppo" and (run_dir / "model.zip").exists() else None)
-    return SeedResult(float(rows[-1]["success_rate"]), float(rows[-1]["mean_return"]),
-                      float(rows[-1].get("trap_rate") or 0.0),
-                      next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None),
-                      None if stops is None else int(sum(stops)))
 
 
 def final_values(cfgs, root: "str | Path | None" = None, ledger: "dict | None" = None,
@@ -300,71 +274,15 @@ def final_values(cfgs, root: "str | Path | None" = None, ledger: "dict | None" =
             if record is not None and root is not None:
                 identity = recorded_identity(cfg.run_dir())
                 if identity:
-                    record[(_ledger_cell(cfg, root), identity)] = result
+                    record[(ledger_cell(cfg, root), identity)] = result
         elif ledger and root is not None:
-            result = ledger.get((_ledger_cell(cfg, root), cell_identity(cfg)))
+            result = ledger.get((ledger_cell(cfg, root), cell_identity(cfg)))
             archived += result is not None
         if result is not None:
             results.append(result)   # otherwise not finished: counted in "seeds n/of"
     return ArmFinal(np.array([r.success for r in results]), np.array([r.returns for r in results]),
                     np.array([r.trap for r in results]), len(cfgs), [r.crossing for r in results],
                     [r.kl_cut for r in results], archived)
-
-
-# -- the per-seed ledger: the study's finished seeds, kept when their cells are not ---------------------
-# Each report writes RESULTS/figures/ablations_seeds.csv: one row per finished seed, keyed by the cell's
-# folder below the cells root and its identity (a digest of the resolved task, the V^M's bytes, the budget,
-# the hyper-parameters and the protocol options: cell.cell_identity). A later report, on this or another
-# machine, reads the seeds it cannot find on disk from it (and from any --ledger file), so a table
-# survives the loss or deletion of its cells and a new item can be compared with an archived one.
-# A cell whose settings changed has another identity: its archived seeds are not used.
-LEDGER_FIELDS = ["cell", "identity", "success", "return", "trap", "positive_from", "kl_cuts"]
-
-
-def _ledger_cell(cfg, root: "str | Path") -> str:
-    return cfg.run_dir().relative_to(Path(root)).as_posix()
-
-
-def _optional_int(text: str) -> "int | None":
-    return None if text == "" else int(text)
-
-
-def read_ledger(path: "str | Path") -> dict:
-    """``{(cell, identity): SeedResult}`` of a ledger file; a bad file raises ``UserError`` naming the
-    file and line."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"ledger {path}: no such file")
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = [f for f in LEDGER_FIELDS if f not in (reader.fieldnames or [])]
-        if missing:
-            raise UserError(f"ledger {path}: missing column(s) {', '.join(missing)} (expected {LEDGER_FIELDS})")
-        entries = {}
-        for line, row in enumerate(reader, start=2):
-            try:
-                entries[(row["cell"], row["identity"])] = SeedResult(
-                    float(row["success"]), float(row["return"]), float(row["trap"]),
-                    _optional_int(row["positive_from"]), _optional_int(row["kl_cuts"]))
-            except (TypeError, ValueError) as exc:
-                raise UserError(f"ledger {path}, line {line}: {exc}") from None
-    return entries
-
-
-def write_ledger(path: "str | Path", entries: dict) -> Path:
-    """Write ``entries`` (as :func:`read_ledger` returns them) sorted by cell, atomically."""
-    import io
-
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(LEDGER_FIELDS)
-    for (cell, identity), r in sorted(entries.items()):
-        writer.writerow([cell, identity, repr(r.success), repr(r.returns), repr(r.trap),
-                         "" if r.crossing is None else r.crossing, "" if r.kl_cut is None else r.kl_cut])
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text(path, buffer.getvalue())
-    return path
 
 
 def _steps(crossing: list) -> str:

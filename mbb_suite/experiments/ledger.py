@@ -1,0 +1,95 @@
+"""The ablation study's per-seed ledger: its finished seeds, kept when their cells are not.
+
+Each report of ``mbb-suite ablations`` writes ``RESULTS/figures/ablations_seeds.csv``: one row per
+finished seed, keyed by the cell's folder below the cells root and its identity (a digest of the
+resolved task, the V^M's bytes, the budget, the hyper-parameters and the protocol options that can
+change that arm: :func:`mbb_suite.experiments.cell.cell_identity`). A later report, on this or another
+machine, reads the seeds it cannot find on disk from it (and from any ``--ledger`` file), so a table
+survives the loss or deletion of its cells and a new item can be compared with an archived one. A cell
+whose settings changed has another identity: its archived seeds are not used.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+from mbb_suite._io import UserError, write_text
+
+
+@dataclass(frozen=True)
+class SeedResult:
+    """What the report reads of one finished seed: its final values, when its mean return first rose
+    above 0 (None: never) and how many epochs its KL stop cut short (None: no KL stop in that run)."""
+    success: float
+    returns: float
+    trap: float
+    crossing: "int | None"
+    kl_cut: "int | None"
+
+
+def seed_result(cfg) -> "SeedResult | None":
+    """The finished cell's :class:`SeedResult`, None while it is not finished (or has no progress row)."""
+    from mbb_suite.experiments.curves import read_progress
+    from mbb_suite.rl.ppo import MBBPPO
+
+    run_dir = cfg.run_dir()
+    if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
+        return None
+    rows = read_progress(run_dir / "progress.csv")
+    stops = (MBBPPO.saved_kl_stops(run_dir / "model.zip")
+             if cfg.algo == "ppo" and (run_dir / "model.zip").exists() else None)
+    return SeedResult(float(rows[-1]["success_rate"]), float(rows[-1]["mean_return"]),
+                      float(rows[-1].get("trap_rate") or 0.0),
+                      next((int(r["timesteps"]) for r in rows if float(r["mean_return"]) > 0), None),
+                      None if stops is None else int(sum(stops)))
+
+
+LEDGER_FIELDS = ["cell", "identity", "success", "return", "trap", "positive_from", "kl_cuts"]
+
+
+def ledger_cell(cfg, root: "str | Path") -> str:
+    return cfg.run_dir().relative_to(Path(root)).as_posix()
+
+
+def _optional_int(text: str) -> "int | None":
+    return None if text == "" else int(text)
+
+
+def read_ledger(path: "str | Path") -> dict:
+    """``{(cell, identity): SeedResult}`` of a ledger file; a bad file raises ``UserError`` naming the
+    file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"ledger {path}: no such file")
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [f for f in LEDGER_FIELDS if f not in (reader.fieldnames or [])]
+        if missing:
+            raise UserError(f"ledger {path}: missing column(s) {', '.join(missing)} (expected {LEDGER_FIELDS})")
+        entries = {}
+        for line, row in enumerate(reader, start=2):
+            try:
+                entries[(row["cell"], row["identity"])] = SeedResult(
+                    float(row["success"]), float(row["return"]), float(row["trap"]),
+                    _optional_int(row["positive_from"]), _optional_int(row["kl_cuts"]))
+            except (TypeError, ValueError) as exc:
+                raise UserError(f"ledger {path}, line {line}: {exc}") from None
+    return entries
+
+
+def write_ledger(path: "str | Path", entries: dict) -> Path:
+    """Write ``entries`` (as :func:`read_ledger` returns them) sorted by cell, atomically."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(LEDGER_FIELDS)
+    for (cell, identity), r in sorted(entries.items()):
+        writer.writerow([cell, identity, repr(r.success), repr(r.returns), repr(r.trap),
+                         "" if r.crossing is None else r.crossing, "" if r.kl_cut is None else r.kl_cut])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text(path, buffer.getvalue())
+    return path
