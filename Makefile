@@ -10,7 +10,8 @@ export MUJOCO_GL ?= egl
 # QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
 # WORKERS= override the budget and the parallel cells; RESULTS= the results root. The figures use the v1
 # tasks and the `paper` protocol (the reference code's training machinery): PROTOCOL=fair and V0=1 switch;
-# TASKS=car (comma-separated) runs only those panels of a target with several tasks (fig2, table1, fig4, fig7).
+# TASKS=car (comma-separated) runs only those panels of a target with several tasks (fig2, table1, fig4, fig7),
+# into RESULTS/figures/NAME_TASKS.* (e.g. fig4_car.png): the whole figure is not overwritten.
 RESULTS ?= $(if $(QUICK),results/quick,results)
 FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
 	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \

@@ -266,6 +266,13 @@ def test_tasks_runs_only_those_panels_of_a_target(quick, monkeypatch):
     assert fig2.tasks == ("quadrotor",)                                 # one of a file's tasks
     with pytest.raises(UserError, match="--tasks trap_goal: fig4 trains only car, quadrotor"):
         paper.run_sweeps("fig4", Budget(quick=True, tasks=("trap_goal",)), quick, workers=1)
+    # drawing one panel writes NAME_TASKS.* and leaves the whole figure as it was
+    whole = (quick / "figures" / "fig4.png").read_bytes()
+    png = paper.make_target("fig4", quick, Budget(quick=True, tasks=("car",)), workers=1)
+    assert png == quick / "figures" / "fig4_car.png" and png.with_suffix(".csv").exists()
+    assert json.loads(png.with_suffix(".json").read_text())["target"] == "fig4"
+    assert {r["task"] for r in csv.DictReader(png.with_suffix(".csv").open())} == {"car"}
+    assert (quick / "figures" / "fig4.png").read_bytes() == whole
 
 
 def test_tasks_filter_names_the_task_before_v0_and_the_cli_checks_it(capsys):

@@ -166,9 +166,12 @@ def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colo
 
 def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,
             cells: list[str], extra: dict | None = None) -> Path:
-    """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json."""
+    """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json (``--tasks``: NAME_TASKS.*,
+    e.g. ``fig4_quadrotor.png``, so that drawing some panels does not overwrite the whole figure)."""
     from mbb_suite._io import write_text
     from mbb_suite.experiments.figures import save_figure, wrap_title
+
+    target, name = name, "_".join((name, *budget.tasks))
 
     seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
     label = budget.label_for(seeds_run)
@@ -176,7 +179,7 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
     fig.suptitle(wrap_title(f"{title} — {label}", fig.get_figwidth()), fontsize=9)
     png = save_figure(fig, out_dir / f"{name}.png")
     _write_csv(out_dir / f"{name}.csv", fields, rows)
-    meta = {"target": name, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
+    meta = {"target": target, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
             "quick": budget.quick, "cells": cells, "wall_s": round(time.time() - started, 1), **(extra or {})}
     write_text(out_dir / f"{name}.json", json.dumps(meta, indent=2))
     return png

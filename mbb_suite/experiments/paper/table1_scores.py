@@ -64,7 +64,8 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
         rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
                      "success_iqm_high": high})   # returns have no common scale across tasks: left empty
     out_dir = results / "figures"
-    _markdown_table(out_dir / "table1.md", rows, budget)
+    markdown = out_dir / f"{'_'.join(('table1', *budget.tasks))}.md"   # as _finish names the rest
+    _markdown_table(markdown, rows, budget)
     groups = [*sweep.tasks, "all"]
     fig, axes = _subplots(1, len(groups), (4, 3.2), sharey=True)
     for ax, group in zip(axes[0], groups):
@@ -79,7 +80,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
         ax.grid(alpha=0.3, axis="x")
     title = "Table 1: final performance"
     return _finish(fig, title, out_dir, "table1", budget, rows, TABLE_FIELDS, started, _cells_of([sweep]),
-                   {"markdown": str(out_dir / "table1.md")})
+                   {"markdown": str(markdown)})
 
 
 def _markdown_table(path: Path, rows: list[dict], budget: Budget) -> None:
