@@ -442,7 +442,7 @@ def plot(study: Study, rows: list[dict], out: Path) -> Path:
         ax.set_yticks(y, [f"{r['item']}  {r['label']}" for r in mine], fontsize=8)
         ax.set_xlim(-1.05, 1.05)
         ax.set_xlabel("effect on final success: IQM(MBB) - IQM(baseline)")
-        ax.set_title(f"{group.label} ({group.variants[1]} vs baseline)")
+        ax.set_title(f"{group.label}\n({group.variants[1]} vs baseline)", fontsize=10)
     return save_figure(fig, out)
 
 
