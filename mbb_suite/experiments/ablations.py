@@ -474,15 +474,15 @@ def _run_ablations(args) -> int:
     only = tuple(s.strip() for s in args.items.split(",") if s.strip()) if args.items else None
     for name in only or ():
         study.item(name)
+    for path in args.ledger:   # before training: a typo must not wait hours to be found
+        if not Path(path).is_file():
+            raise UserError(f"--ledger: no such file {path}")
     if not args.report:
         statuses = run(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
                        workers=args.workers)
         failed = [s for s in statuses if s["status"] == "failed"]
         for s in failed:
             print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")
-    for path in args.ledger:
-        if not Path(path).is_file():
-            raise UserError(f"--ledger: no such file {path}")
     rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
                   ledgers=args.ledger)
     stem = "ablations_quick" if args.quick else "ablations"
