@@ -113,6 +113,22 @@ def test_a_results_folder_holds_one_budget(tmp_path):
         runner.train(_cfg(tmp_path, timesteps=512, overrides={**QUICK, "n_epochs": 2}))
 
 
+def test_an_n_timesteps_override_is_the_budget_everywhere(tmp_path):
+    """The budget is one number: the one trained, recorded, checked and put in the cell's identity."""
+    from mbb_suite.experiments import cell
+
+    cfg = _cfg(tmp_path, timesteps=None, overrides={**QUICK, "n_timesteps": 512})
+    assert cell.cell_budget(cfg) == 512
+    run_dir = runner.train(cfg)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["total_timesteps"] == 512 and int((run_dir / "DONE").read_text()) == 512
+    assert [int(r["timesteps"]) for r in _rows(run_dir)][-1] == 512
+    assert cell.recorded_identity(run_dir) == cell.cell_identity(cfg)
+    runner.train(cfg)   # the same budget: skipped, not refused
+    with pytest.raises(ValueError, match="holds a run with 512 steps"):
+        runner.train(_cfg(tmp_path, timesteps=None, overrides={**QUICK, "n_timesteps": 1024}))
+
+
 def test_td3_cell_stopped_by_a_signal_resumes_where_it_stopped(tmp_path, monkeypatch, capsys):
     import os
     import signal

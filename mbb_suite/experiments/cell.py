@@ -119,6 +119,19 @@ def hyperparameters(algo: str, env_id: str) -> dict:
     return dict(table[env_id])
 
 
+def cell_hyperparameters(cfg: RunConfig, task: "task_lib.Task | None" = None) -> dict:
+    """A cell's hyper-parameters as ``config.json`` records them: ``baselines/<algo>.yml`` for its task's
+    env id with the cell's ``overrides`` on top (the protocol's ``vf_coef`` / ``td3_lr`` are applied by
+    :func:`build_model` and recorded under ``protocol``)."""
+    task = task or cfg.load_task()
+    return {**hyperparameters(cfg.algo, _env_id(task)), **cfg.overrides}
+
+
+def cell_budget(cfg: RunConfig, task: "task_lib.Task | None" = None) -> int:
+    """A cell's total steps: ``timesteps``, else ``n_timesteps`` of :func:`cell_hyperparameters`."""
+    return int(cfg.timesteps or cell_hyperparameters(cfg, task)["n_timesteps"])
+
+
 def _policy_kwargs(text: str) -> dict:
     return eval(text, {"__builtins__": {}}, {"dict": dict, "nn": torch.nn})  # rl-zoo's string convention
 
@@ -158,7 +171,7 @@ def check_cell(cfg: RunConfig) -> None:
     path = run_dir / "config.json"
     if not path.exists():
         return
-    total = int(cfg.timesteps or hyperparameters(cfg.algo, _env_id(cfg.load_task()))["n_timesteps"])
+    total = cell_budget(cfg)
     old = json.loads(path.read_text())
     if old.get("total_timesteps") != total or old.get("run", {}).get("overrides", {}) != json.loads(
             json.dumps(overrides, default=str)):
@@ -214,8 +227,7 @@ def cell_identity(cfg: RunConfig) -> str:
     the resolved protocol options that can change this arm (those its folder name counts). Two cells with the same folder name and identity train alike; the
     ablation study's per-seed ledger keys its archived results by both."""
     task = cfg.load_task()
-    hyper = {**hyperparameters(cfg.algo, _env_id(task)), **cfg.overrides}
-    total = int(cfg.timesteps or hyper["n_timesteps"])
+    hyper, total = cell_hyperparameters(cfg, task), cell_budget(cfg, task)
     vm_path = cell_vm_path(cfg, task, hyper["gamma"])
     return _identity_digest(task.hash, _sha256(Path(vm_path)) if vm_path else None, total, hyper,
                             protocol_options(cfg, task), cfg.algo, cfg.variant)

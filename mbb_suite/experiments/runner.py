@@ -54,7 +54,8 @@ from mbb_suite import envs, task as task_lib
 from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, check_choice, quiet_mujoco_log,
                            stop_on_signals, stop_reason, write_text)
 # The cell's configuration and model (re-exported: ``runner.RunConfig``, ``runner.build_model``, ...).
-from mbb_suite.experiments.cell import (RunConfig, _env_id, _make_env, _sha256, build_model, cell_vm_path,  # noqa: F401
+from mbb_suite.experiments.cell import (RunConfig, _env_id, _make_env, _sha256, build_model, cell_budget,  # noqa: F401
+                                        cell_hyperparameters, cell_vm_path,
                                         check_cell, check_resume, _changed_since, default_vm_path,
                                         hyperparameters, parse_options, protocol_options, task_folder,
                                         _policy_kwargs)
@@ -353,8 +354,7 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
     quiet_mujoco_log()
     task = cfg.load_task()
     run_dir = cfg.run_dir()
-    hyper = hyperparameters(cfg.algo, _env_id(task))
-    total = int(cfg.timesteps or hyper["n_timesteps"])
+    hyper, total = cell_hyperparameters(cfg, task), cell_budget(cfg, task)
     check_cell(cfg)
     if (run_dir / "DONE").exists():
         print(f"{run_dir}: finished earlier, skipped{_changed_since(run_dir, task)}", flush=True)
@@ -373,7 +373,7 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
 
 def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dict, total: int, mode: str) -> Path:
     options = protocol_options(cfg, task)
-    vm_path = cell_vm_path(cfg, task, {**hyper, **cfg.overrides}["gamma"])
+    vm_path = cell_vm_path(cfg, task, hyper["gamma"])
     env = _make_env(task, cfg.seed, options["td3_timeout"] if cfg.algo == "td3" else "terminal")
     algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
     episodes, wall_time = 0, 0.0
@@ -389,7 +389,7 @@ def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dic
     model.set_logger(_quiet_logger())
     config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
               "task_overrides": list(task.overrides), "task_toml": task.source,
-              "env_id": _env_id(task), "hyperparameters": {**hyper, **cfg.overrides},
+              "env_id": _env_id(task), "hyperparameters": hyper,
               "protocol": {"name": cfg.protocol, "options": cfg.protocol_options, "resolved": options},
               "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
               "versions": {"mbb_suite": mbb_suite.__version__, "torch": torch.__version__,
