@@ -183,14 +183,16 @@ NUMBERS = ("success_iqm", "success_lo", "success_hi", "return_iqm", "return_lo",
            "effect_hi")
 
 
-def _same_table(a: dict, b: dict) -> None:
+def _same_table(a: dict, b: dict, digits: "int | None" = None) -> None:
+    """The same rows; ``digits``: b's numbers went through a csv written to that many decimals."""
     assert a.keys() == b.keys()
     for key in a:
         for field in ("success_per_seed", "trap_per_seed", "positive_from", "kl_cut_per_seed", "seeds", "matters"):
             assert a[key].get(field) == b[key].get(field), (key, field)
         for field in NUMBERS:
             if field in a[key]:
-                assert a[key][field] == pytest.approx(b[key][field], nan_ok=True), (key, field)
+                tol = {} if digits is None else {"abs": 0.6 * 10.0 ** -digits}
+                assert a[key][field] == pytest.approx(b[key][field], nan_ok=True, **tol), (key, field)
 
 
 def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
@@ -227,6 +229,51 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
 
     # a cell whose settings changed (here the budget) has another identity: its archived seeds are not used
     assert ablations.report(study, tmp_path / "third", timesteps=2048, ledgers=[ledger_path]) == []
+
+
+def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
+    path = tmp_path / "study.toml"
+    path.write_text(SMALL)
+    study = ablations.load_study(path)
+    results = tmp_path / "results"
+    table = ablations.cells(study, results, only=("S", "A"))
+    finals = {("S", "baseline"): [0.0] * 5, ("S", "vi-fixed"): [0.0, 0.0, 0.1, 0.0, 0.0],
+              ("A", "baseline"): [0.0, 0.2, 0.0, 0.0, 0.0], ("A", "vi-fixed"): [0.9, 0.8, 0.95, 0.7, 0.85]}
+    for (item, arm), values in finals.items():
+        for cfg, value in zip(table[item][arm], values):
+            _fake_cell(cfg, value)   # no config.json: these seeds reach no ledger
+    first = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
+    earlier = tmp_path / "earlier.csv"
+    shutil.copy(results / "figures" / "ablations.csv", earlier)
+    assert ablations.read_ledger(results / "figures" / "ablations_seeds.csv") == {}
+
+    # S's cells are lost and in no ledger: its rows come from the earlier table, and A (on disk) is still
+    # compared with it
+    shutil.rmtree(table["S"]["baseline"][0].run_dir().parent)
+    shutil.rmtree(table["S"]["vi-fixed"][0].run_dir().parent)
+    assert {r["item"] for r in ablations.report(study, results)} == {"A"}
+    again = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
+    _same_table(first, again, digits=4)
+    assert again[("S", "vi-fixed")]["archived"] == "table" and again[("A", "vi-fixed")]["archived"] == 0
+    assert again[("A", "vi-fixed")]["matters"] == "yes"
+    assert "5/5 (earlier table)" in (results / "figures" / "ablations.md").read_text()
+    with (results / "figures" / "ablations.csv").open() as fh:
+        assert [r["archived"] for r in csv.DictReader(fh)] == ["table", "table", "0", "0"]
+
+    # an item with seeds of its own never takes the table's rows, even fewer of them
+    shutil.rmtree(table["A"]["vi-fixed"][4].run_dir())
+    partial = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
+    assert partial[("A", "vi-fixed")]["seeds"] == 4 and partial[("A", "vi-fixed")]["archived"] == 0
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("item,arm\nS,baseline\n")
+    with pytest.raises(UserError, match="missing column.*seeds"):
+        ablations.read_table(bad)
+    bad.write_text(earlier.read_text().replace(",5,5,", ",five,5,", 1))
+    with pytest.raises(UserError, match="line 2"):
+        ablations.read_table(bad)
+    assert cli.main(["ablations", "--report", "--results", str(results), "--table", str(tmp_path / "none.csv")]) != 0
+    assert "--table: no such file" in capsys.readouterr().err
 
 
 def test_a_bad_ledger_names_the_file_and_line(tmp_path, capsys):

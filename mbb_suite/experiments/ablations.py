@@ -29,7 +29,6 @@ the whole pipeline in a few minutes.
 
 from __future__ import annotations
 
-import csv
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -38,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite._io import UserError, check_int, write_text
-from mbb_suite.experiments.ledger import ledger_cell, read_ledger, seed_result, write_ledger
+from mbb_suite.experiments.ledger import (FIELDS, ledger_cell, read_ledger, read_table, seed_result, write_ledger,  # noqa: F401
+                                          write_table)
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
@@ -290,19 +290,14 @@ def _steps(crossing: list) -> str:
     return " ".join("—" if t is None else f"{t / 1000:.0f}K" for t in crossing)
 
 
-FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
-          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from", "kl_cut_per_seed", "effect",
-          "effect_lo",
-          "effect_hi", "matters", "archived"]
-
-
 def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None,
-           ledgers=()) -> list[dict]:
+           ledgers=(), tables=()) -> list[dict]:
     """The study's table (one row per item and arm, the effect on the MBB arm's row; items with no
     finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
     returns the rows. Seeds not finished on disk are read from the ledger
     ``RESULTS/figures/ablations[_quick]_seeds.csv`` and the ``ledgers`` files where they are there;
-    the ledger is then rewritten with every seed it held plus those finished on disk."""
+    the ledger is then rewritten with every seed it held plus those finished on disk. An item with no
+    seed at all takes its rows from the earlier tables ``tables`` (:func:`read_table`) where they have it."""
     table = cells(study, results, quick, timesteps, seeds, only)
     figures = Path(results) / "figures"
     stem = "ablations_quick" if quick else "ablations"
@@ -311,7 +306,9 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     ledger = {}
     for path in ([own] if own.exists() else []) + [Path(p) for p in ledgers]:
         ledger.update(read_ledger(path))
-    record = dict(ledger)
+    record, earlier = dict(ledger), {}
+    for path in tables:
+        earlier.update(read_table(path))
     rows, effects = [], {}
     for item in study.items:
         if item.name not in table:
@@ -320,8 +317,14 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v], root, ledger, record) for v in (base_variant, mbb_variant)}
-        if not any(len(arms[v].success) for v in arms):
-            continue   # nothing finished yet: not in the table
+        if not any(len(arms[v].success) for v in arms):   # nothing finished: an earlier table's rows, or none
+            old = [earlier.get((item.name, v)) for v in (base_variant, mbb_variant)]
+            if all(old) and "effect" in old[1]:
+                compare = compared_with(study, item)
+                rows += [{**r, "group": item.group, "kind": item.kind, "label": item.label, "archived": "table",
+                          "compare": compare.name if compare else ""} for r in old]
+                effects[item.name] = (old[1]["effect"], old[1]["effect_lo"], old[1]["effect_hi"])
+            continue
         s_base, s_mbb = arms[base_variant].success, arms[mbb_variant].success
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
         lo, hi = effect_ci(s_mbb, s_base, rng)
@@ -352,23 +355,11 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             row["matters"] = "?"
         else:
             row["matters"] = "yes" if not row["effect_lo"] <= reference <= row["effect_hi"] else "no"
-    _write_csv(figures / f"{stem}.csv", rows)
+    write_table(figures / f"{stem}.csv", rows)
     write_ledger(own, record)
     write_text(figures / f"{stem}.md", markdown(study, rows))
     plot(study, rows, figures / f"{stem}.png")
     return rows
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    import io
-
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, FIELDS, extrasaction="ignore")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text(path, buffer.getvalue())
 
 
 def _ci(value: float, lo: float, hi: float, digits: int = 2) -> str:
@@ -386,7 +377,8 @@ def markdown(study: Study, rows: list[dict]) -> str:
              "bootstrap CIs; *return > 0 from*: per seed, the first step at which the mean return of the last 100 "
              "episodes was above 0 (— never); *KL cuts*: per seed, the epochs that the KL stop cut short over "
              "the whole run (0: it never fired, so the run is the one without it); *seeds*: finished of asked "
-             "(*archived*: read from the per-seed ledger, their cells not on disk); effect = IQM success (MBB) - "
+             "(*archived*: read from the per-seed ledger, their cells not on disk; *earlier table*: the row of an earlier "
+             "report, its seeds in neither); effect = IQM success (MBB) - "
              "IQM success (baseline); *matters*: its CI excludes the compared item's effect.", ""]
     for group in study.groups.values():
         group_rows = [r for r in rows if r["group"] == group.name]
@@ -403,7 +395,8 @@ def markdown(study: Study, rows: list[dict]) -> str:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             cuts = f"{r['kl_cut_per_seed'] or '—'} | " if kl else ""
-            archived = f" ({r['archived']} archived)" if r.get("archived") else ""
+            archived = (" (earlier table)" if r.get("archived") == "table"
+                        else f" ({r['archived']} archived)" if r.get("archived") else "")
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']}{archived} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
                          f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {r['positive_from'] or '—'} | "
@@ -461,6 +454,9 @@ def add_ablations_parser(subparsers) -> None:
                    help="a per-seed ledger (e.g. docs/img/ablations/ablations_seeds.csv) to read the seeds "
                         "whose cells are not on disk from (repeatable; RESULTS/figures/ablations_seeds.csv "
                         "is always read)")
+    p.add_argument("--table", action="append", default=[], metavar="FILE",
+                   help="an earlier ablations.csv whose rows stand in for items with no seed on disk or in a "
+                        "ledger (repeatable; e.g. docs/img/ablations/ablations.csv)")
     p.set_defaults(func=_run_ablations)
 
 
@@ -474,9 +470,10 @@ def _run_ablations(args) -> int:
     only = tuple(s.strip() for s in args.items.split(",") if s.strip()) if args.items else None
     for name in only or ():
         study.item(name)
-    for path in args.ledger:   # before training: a typo must not wait hours to be found
-        if not Path(path).is_file():
-            raise UserError(f"--ledger: no such file {path}")
+    for flag, paths in (("--ledger", args.ledger), ("--table", args.table)):   # before training: a typo
+        for path in paths:                                                       # must not wait hours
+            if not Path(path).is_file():
+                raise UserError(f"{flag}: no such file {path}")
     if not args.report:
         statuses = run(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
                        workers=args.workers)
@@ -484,7 +481,7 @@ def _run_ablations(args) -> int:
         for s in failed:
             print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")
     rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
-                  ledgers=args.ledger)
+                  ledgers=args.ledger, tables=args.table)
     stem = "ablations_quick" if args.quick else "ablations"
     print(f"wrote {Path(args.results) / 'figures' / stem}.csv/.md/.png ({len(rows)} rows)")
     return 0

@@ -7,6 +7,10 @@ change that arm: :func:`mbb_suite.experiments.cell.cell_identity`). A later repo
 machine, reads the seeds it cannot find on disk from it (and from any ``--ledger`` file), so a table
 survives the loss or deletion of its cells and a new item can be compared with an archived one. A cell
 whose settings changed has another identity: its archived seeds are not used.
+
+Items measured before the ledger existed survive only as rows of an earlier table (its
+``ablations.csv``): :func:`read_table` reads them, and a report given ``--table FILE`` shows such an
+item's rows as they were (marked *earlier table*) when it has no seed on disk or in a ledger.
 """
 
 from __future__ import annotations
@@ -93,3 +97,61 @@ def write_ledger(path: "str | Path", entries: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text(path, buffer.getvalue())
     return path
+
+
+FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
+          "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from",
+          "kl_cut_per_seed", "effect", "effect_lo", "effect_hi", "matters", "archived"]   # ablations.csv
+
+
+def write_table(path: "str | Path", rows: list[dict]) -> Path:
+    """The study's table as ``ablations.csv`` (columns :data:`FIELDS`; floats to 4 decimals), atomically."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text(path, buffer.getvalue())
+    return path
+
+
+TABLE_NUMBERS = ("success_iqm", "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "effect",
+                 "effect_lo", "effect_hi")
+TABLE_FIELDS = ("item", "arm", "seeds", "of", "success_per_seed", "trap_per_seed", "positive_from",
+                "kl_cut_per_seed") + TABLE_NUMBERS
+
+
+def read_table(path: "str | Path") -> dict:
+    """``{(item, arm): row}`` of an earlier report's ``ablations.csv``, its numbers parsed (an empty
+    effect: the baseline's row, no effect). Its seeds cannot be checked against the cells' identities:
+    a report uses a row only for an item it has no seed of, and says so. A bad file raises
+    ``UserError`` naming the file and line."""
+    import math
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"table {path}: no such file")
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [f for f in TABLE_FIELDS if f not in (reader.fieldnames or [])]
+        if missing:
+            raise UserError(f"table {path}: missing column(s) {', '.join(missing)} (an ablations.csv of "
+                            f"`mbb-suite ablations`)")
+        rows = {}
+        for line, raw in enumerate(reader, start=2):
+            row = {k: v for k, v in raw.items() if k not in TABLE_NUMBERS and k != "matters"}
+            try:
+                row["seeds"], row["of"] = int(raw["seeds"]), int(raw["of"])
+                for k in TABLE_NUMBERS:
+                    if raw[k] != "":
+                        row[k] = float(raw[k])
+                    elif not k.startswith("effect"):
+                        row[k] = math.nan
+            except (TypeError, ValueError) as exc:
+                raise UserError(f"table {path}, line {line}: {exc}") from None
+            rows[(row["item"], row["arm"])] = row
+    return rows
