@@ -195,7 +195,8 @@ def _same_table(a: dict, b: dict, digits: "int | None" = None) -> None:
                 assert a[key][field] == pytest.approx(b[key][field], nan_ok=True, **tol), (key, field)
 
 
-def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
+def _finished_s_and_a(tmp_path, config: bool):
+    """The small study's items S and A, every seed finished (with a config.json: ``config``)."""
     path = tmp_path / "study.toml"
     path.write_text(SMALL)
     study = ablations.load_study(path)
@@ -205,7 +206,12 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
               ("A", "baseline"): [0.0, 0.2, 0.0, 0.0, 0.0], ("A", "vi-fixed"): [0.9, 0.8, 0.95, 0.7, 0.85]}
     for (item, arm), values in finals.items():
         for cfg, value in zip(table[item][arm], values):
-            _fake_cell(cfg, value, config=True)
+            _fake_cell(cfg, value, config=config)
+    return study, results, table
+
+
+def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
+    study, results, table = _finished_s_and_a(tmp_path, config=True)
     first = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
     ledger_path = results / "figures" / "ablations_seeds.csv"
     assert len(ablations.read_ledger(ledger_path)) == 20          # one row per finished seed
@@ -232,16 +238,7 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
 
 
 def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
-    path = tmp_path / "study.toml"
-    path.write_text(SMALL)
-    study = ablations.load_study(path)
-    results = tmp_path / "results"
-    table = ablations.cells(study, results, only=("S", "A"))
-    finals = {("S", "baseline"): [0.0] * 5, ("S", "vi-fixed"): [0.0, 0.0, 0.1, 0.0, 0.0],
-              ("A", "baseline"): [0.0, 0.2, 0.0, 0.0, 0.0], ("A", "vi-fixed"): [0.9, 0.8, 0.95, 0.7, 0.85]}
-    for (item, arm), values in finals.items():
-        for cfg, value in zip(table[item][arm], values):
-            _fake_cell(cfg, value)   # no config.json: these seeds reach no ledger
+    study, results, table = _finished_s_and_a(tmp_path, config=False)   # no config.json: no ledger rows
     first = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
     earlier = tmp_path / "earlier.csv"
     shutil.copy(results / "figures" / "ablations.csv", earlier)

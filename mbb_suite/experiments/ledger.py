@@ -64,23 +64,28 @@ def _optional_int(text: str) -> "int | None":
 def read_ledger(path: "str | Path") -> dict:
     """``{(cell, identity): SeedResult}`` of a ledger file; a bad file raises ``UserError`` naming the
     file and line."""
+    entries = {}
+    for line, row in _rows("ledger", path, LEDGER_FIELDS, f"expected {LEDGER_FIELDS}"):
+        try:
+            entries[(row["cell"], row["identity"])] = SeedResult(
+                float(row["success"]), float(row["return"]), float(row["trap"]),
+                _optional_int(row["positive_from"]), _optional_int(row["kl_cuts"]))
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"ledger {path}, line {line}: {exc}") from None
+    return entries
+
+
+def _rows(what: str, path: "str | Path", fields, expected: str):
+    """``(line, row)`` of a csv file with the columns ``fields``; ``UserError`` naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"ledger {path}: no such file")
+        raise UserError(f"{what} {path}: no such file")
     with path.open(newline="") as fh:
         reader = csv.DictReader(fh)
-        missing = [f for f in LEDGER_FIELDS if f not in (reader.fieldnames or [])]
+        missing = [f for f in fields if f not in (reader.fieldnames or [])]
         if missing:
-            raise UserError(f"ledger {path}: missing column(s) {', '.join(missing)} (expected {LEDGER_FIELDS})")
-        entries = {}
-        for line, row in enumerate(reader, start=2):
-            try:
-                entries[(row["cell"], row["identity"])] = SeedResult(
-                    float(row["success"]), float(row["return"]), float(row["trap"]),
-                    _optional_int(row["positive_from"]), _optional_int(row["kl_cuts"]))
-            except (TypeError, ValueError) as exc:
-                raise UserError(f"ledger {path}, line {line}: {exc}") from None
-    return entries
+            raise UserError(f"{what} {path}: missing column(s) {', '.join(missing)} ({expected})")
+        yield from enumerate(reader, start=2)
 
 
 def write_ledger(path: "str | Path", entries: dict) -> Path:
@@ -132,26 +137,17 @@ def read_table(path: "str | Path") -> dict:
     ``UserError`` naming the file and line."""
     import math
 
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"table {path}: no such file")
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = [f for f in TABLE_FIELDS if f not in (reader.fieldnames or [])]
-        if missing:
-            raise UserError(f"table {path}: missing column(s) {', '.join(missing)} (an ablations.csv of "
-                            f"`mbb-suite ablations`)")
-        rows = {}
-        for line, raw in enumerate(reader, start=2):
-            row = {k: v for k, v in raw.items() if k not in TABLE_NUMBERS and k != "matters"}
-            try:
-                row["seeds"], row["of"] = int(raw["seeds"]), int(raw["of"])
-                for k in TABLE_NUMBERS:
-                    if raw[k] != "":
-                        row[k] = float(raw[k])
-                    elif not k.startswith("effect"):
-                        row[k] = math.nan
-            except (TypeError, ValueError) as exc:
-                raise UserError(f"table {path}, line {line}: {exc}") from None
-            rows[(row["item"], row["arm"])] = row
+    rows = {}
+    for line, raw in _rows("table", path, TABLE_FIELDS, "an ablations.csv of `mbb-suite ablations`"):
+        row = {k: v for k, v in raw.items() if k not in TABLE_NUMBERS and k != "matters"}
+        try:
+            row["seeds"], row["of"] = int(raw["seeds"]), int(raw["of"])
+            for k in TABLE_NUMBERS:
+                if raw[k] != "":
+                    row[k] = float(raw[k])
+                elif not k.startswith("effect"):
+                    row[k] = math.nan
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"table {path}, line {line}: {exc}") from None
+        rows[(row["item"], row["arm"])] = row
     return rows
