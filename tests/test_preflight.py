@@ -52,8 +52,9 @@ def test_trap_goal_v1_lowering_the_thrust_leads_into_the_trap():
     """The paper's premise: the nearest improvement of the untrained policy (lowering the thrust)
     leads into the +100 trap, never the goal. The v1 target asked for >= 30 % trap at -0.75 N per
     motor; the v1 env gives 28.9 % there (9,000 episodes, 95 % CI about [28.0, 29.9] %; that target was
-    measured on v0 dynamics with only the mass and thrust changed), and >= 30 % from -0.85 N. Both
-    are pinned here; docs/fidelity.md reports the shortfall."""
+    measured on v0 dynamics with the mass and thrust changed and a spread of 0.217 N, narrower than the
+    reference's 0.325 N), and >= 30 % from -0.85 N. Both are pinned here; docs/fidelity.md reports the
+    shortfall and its cause."""
     r = preflight("trap_goal", PINNED, shift=(-0.75, -0.75), progress=False)
     _check_result(r, PINNED)
     assert r["mean"] == pytest.approx([6.95, 6.95]) and r["shift"] == [-0.75, -0.75]
