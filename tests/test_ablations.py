@@ -95,7 +95,7 @@ def test_iqm_and_bootstrap():
 def _fake_config(cfg) -> dict:
     """The identity fields of the config.json that ``runner.train`` writes for ``cfg``."""
     task = cfg.load_task()
-    hyper = {**cell_lib.hyperparameters(cfg.algo, cell_lib._env_id(task)), **cfg.overrides}
+    hyper = cell_lib.cell_hyperparameters(cfg, task)
     vm = cell_lib.cell_vm_path(cfg, task, hyper["gamma"])
     return {"run": {"algo": cfg.algo, "variant": cfg.variant}, "task_hash": task.hash, "total_timesteps": int(cfg.timesteps), "hyperparameters": hyper,
             "protocol": {"resolved": cell_lib.protocol_options(cfg, task)},

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite._io import UserError, check_int, write_text
-from mbb_suite.experiments.ledger import (FIELDS, ledger_cell, read_ledger, read_table, seed_result, write_ledger,  # noqa: F401
+from mbb_suite.experiments.ledger import (ledger_cell, read_ledger, read_table, seed_result, write_ledger,
                                           write_table)
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 

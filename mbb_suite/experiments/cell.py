@@ -127,9 +127,10 @@ def cell_hyperparameters(cfg: RunConfig, task: "task_lib.Task | None" = None) ->
     return {**hyperparameters(cfg.algo, _env_id(task)), **cfg.overrides}
 
 
-def cell_budget(cfg: RunConfig, task: "task_lib.Task | None" = None) -> int:
-    """A cell's total steps: ``timesteps``, else ``n_timesteps`` of :func:`cell_hyperparameters`."""
-    return int(cfg.timesteps or cell_hyperparameters(cfg, task)["n_timesteps"])
+def cell_budget(cfg: RunConfig, hyper: "dict | None" = None) -> int:
+    """A cell's total steps: ``timesteps``, else ``n_timesteps`` of its :func:`cell_hyperparameters`
+    (``hyper``, when the caller has them already)."""
+    return int(cfg.timesteps or (hyper or cell_hyperparameters(cfg))["n_timesteps"])
 
 
 def _policy_kwargs(text: str) -> dict:
@@ -227,7 +228,8 @@ def cell_identity(cfg: RunConfig) -> str:
     the resolved protocol options that can change this arm (those its folder name counts). Two cells with the same folder name and identity train alike; the
     ablation study's per-seed ledger keys its archived results by both."""
     task = cfg.load_task()
-    hyper, total = cell_hyperparameters(cfg, task), cell_budget(cfg, task)
+    hyper = cell_hyperparameters(cfg, task)
+    total = cell_budget(cfg, hyper)
     vm_path = cell_vm_path(cfg, task, hyper["gamma"])
     return _identity_digest(task.hash, _sha256(Path(vm_path)) if vm_path else None, total, hyper,
                             protocol_options(cfg, task), cfg.algo, cfg.variant)

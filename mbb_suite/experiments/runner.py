@@ -354,7 +354,8 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
     quiet_mujoco_log()
     task = cfg.load_task()
     run_dir = cfg.run_dir()
-    hyper, total = cell_hyperparameters(cfg, task), cell_budget(cfg, task)
+    hyper = cell_hyperparameters(cfg, task)
+    total = cell_budget(cfg, hyper)
     check_cell(cfg)
     if (run_dir / "DONE").exists():
         print(f"{run_dir}: finished earlier, skipped{_changed_since(run_dir, task)}", flush=True)
