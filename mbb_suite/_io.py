@@ -8,9 +8,10 @@
 * stopping on a signal: inside :func:`stop_on_signals` SIGINT/SIGTERM set :data:`STOP`; the loops
   that poll it save what they have and raise :class:`Interrupted` (a second signal raises
   ``KeyboardInterrupt`` at once);
-* pool workers (:func:`init_worker_process`): a worker gets SIGTERM when its parent dies (Linux
-  ``prctl(PR_SET_PDEATHSIG)``, elsewhere a watchdog thread polling ``os.getppid()``) and stops like
-  on a signal; the parent asks its workers to stop through a shared event;
+* pool workers (:func:`init_worker_process`, :func:`worker_job`): a worker gets SIGTERM when its
+  parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``, elsewhere a watchdog thread polling
+  ``os.getppid()``); an idle worker then exits at once, a busy one stops its job like on a signal and
+  exits when the job has stopped; the parent asks its workers to stop through a shared event;
 * :class:`FileLock`: one process at a time holds a folder (``fcntl.flock`` on a lock file naming the
   holder's pid and host; the kernel drops the lock of a dead process, so a stale lock file is taken over);
 * :func:`quiet_mujoco_log`: MuJoCo warnings go to the console only, not to ``MUJOCO_LOG.TXT`` in the
@@ -122,7 +123,7 @@ def check_choice(name: str, value, choices) -> str:
 
 # --- stopping on a signal ---------------------------------------------------------------------------
 STOP = threading.Event()   # set by a signal (or a worker's parent): long loops save and stop
-_state = {"reason": None, "depth": 0, "old": {}, "worker": False, "parent": None}
+_state = {"reason": None, "depth": 0, "old": {}, "worker": False, "parent": None, "busy": False}
 
 
 class Interrupted(KeyboardInterrupt):
@@ -193,8 +194,15 @@ def parent_gone() -> bool:
 
 
 def _worker_signal(signum, frame) -> None:
-    request_stop("parent process died" if parent_gone() else _signal_name(signum))
-    if parent_gone():   # nobody waits for this worker: exit even if its job does not stop
+    """SIGINT/SIGTERM in a pool worker. The death signal comes once per exiting thread of the parent:
+    the first ones while a sibling thread still stands in for it (``getppid`` unchanged), the last one
+    when the whole process has gone. So a job may already have stopped, and the worker gone idle,
+    before the worker can see that it is orphaned: an idle orphan exits here, at once."""
+    orphaned = parent_gone()
+    request_stop("parent process died" if orphaned else _signal_name(signum))
+    if orphaned and not _state["busy"]:   # no job to stop, nobody to take a result
+        os._exit(1)
+    if orphaned:   # nobody waits for this worker: exit even if its job does not stop
         timer = threading.Timer(120.0, os._exit, args=(1,))
         timer.daemon = True
         timer.start()
@@ -231,6 +239,18 @@ def exit_if_orphaned() -> None:
     """In a worker whose parent died: exit now (nobody can receive its result)."""
     if parent_gone():
         os._exit(1)
+
+
+@contextmanager
+def worker_job():
+    """Around one job of a pool worker: while inside, the parent's death stops the job
+    (:data:`STOP`), and the worker exits when the job has ended; outside, it exits at once."""
+    _state["busy"] = True
+    try:
+        yield
+    finally:
+        _state["busy"] = False
+        exit_if_orphaned()
 
 
 # --- locks --------------------------------------------------------------------------------------------

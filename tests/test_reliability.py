@@ -252,6 +252,34 @@ def test_sweep_workers_exit_when_the_parent_is_killed(tmp_path):
         pass
 
 
+IDLE_POOL = """
+import os, sys, threading, time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from mbb_suite._io import init_worker_process
+for _ in range(3):   # a parent with threads: its death signal comes once per thread
+    threading.Thread(target=time.sleep, args=(600,), daemon=True).start()
+pool = ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=init_worker_process,
+                           initargs=(os.getpid(), None))
+print(pool.submit(os.getpid).result(), flush=True)   # the job is done: the worker waits for the next
+time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_an_idle_worker_exits_at_once_when_its_parent_is_killed():
+    """The death signal first comes while a sibling thread of the dying parent stands in for it;
+    the worker must still exit, at once, when the parent has gone (not after the 120 s fallback)."""
+    parent = subprocess.Popen([sys.executable, "-c", IDLE_POOL], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        assert not _proc_gone(worker)
+    finally:
+        parent.kill()
+        parent.wait()
+    _wait_for(lambda: _proc_gone(worker), timeout=20, what=f"the idle worker {worker} to exit")
+
+
 def test_mpc_generate_stops_on_a_signal_and_resumes(tmp_path):
     from mbb_suite.mpc import data
 

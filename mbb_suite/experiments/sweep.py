@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-from mbb_suite._io import (STOP, Interrupted, UserError, check_choice, check_int, exit_if_orphaned,
-                           init_worker_process, stop_on_signals, stop_reason)
+from mbb_suite._io import (STOP, Interrupted, UserError, check_choice, check_int, init_worker_process,
+                           stop_on_signals, stop_reason, worker_job)
 from mbb_suite.experiments.cell import RunConfig
 from mbb_suite.task import TaskError, _Reader, read_toml
 
@@ -212,19 +212,18 @@ def _run_cell(cfg_fields: dict, progress: str = "none") -> dict:
 
     torch.set_num_threads(1)
     cfg = RunConfig(**cfg_fields)
-    try:
-        if STOP.is_set():
-            return {"cell": cfg.label, "status": "not started"}
-        finished = (cfg.run_dir() / "DONE").exists()
-        runner.train(cfg, progress=progress)   # checks the budget, skips a finished cell
-        return {"cell": cfg.label, "status": "skipped" if finished else "done"}
-    except KeyboardInterrupt as exc:   # Interrupted (a signal: checkpoint saved) or a cancelled Ray task
-        return {"cell": cfg.label, "status": "interrupted", "error": str(exc) or type(exc).__name__}
-    except Exception as exc:  # noqa: BLE001  (reported, not raised)
-        return {"cell": cfg.label, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc()}
-    finally:
-        exit_if_orphaned()   # the sweep process died: nobody waits for this result
+    with worker_job():   # the sweep process died: the cell stops, and nobody waits for its result
+        try:
+            if STOP.is_set():
+                return {"cell": cfg.label, "status": "not started"}
+            finished = (cfg.run_dir() / "DONE").exists()
+            runner.train(cfg, progress=progress)   # checks the budget, skips a finished cell
+            return {"cell": cfg.label, "status": "skipped" if finished else "done"}
+        except KeyboardInterrupt as exc:   # Interrupted (a signal: checkpoint saved) or a cancelled Ray task
+            return {"cell": cfg.label, "status": "interrupted", "error": str(exc) or type(exc).__name__}
+        except Exception as exc:  # noqa: BLE001  (reported, not raised)
+            return {"cell": cfg.label, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                    "traceback": traceback.format_exc()}
 
 
 def _reporter(total: int, enabled: bool):

@@ -61,7 +61,7 @@ import numpy as np
 
 from mbb_suite import task as task_lib
 from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, exit_if_orphaned,
-                           init_worker_process, stop_on_signals, stop_reason)
+                           init_worker_process, stop_on_signals, stop_reason, worker_job)
 from mbb_suite.mpc.config import MPCConfig
 from mbb_suite.mpc.labels import GOAL_TOLERANCE, label_trajectory, state_events  # noqa: F401
 from mbb_suite.mpc.starts import _sampling_box, sample_starts, solve_starts  # noqa: F401
@@ -88,6 +88,12 @@ def _init_worker(task_source: str, task_hash: str, parent_pid: int | None = None
         raise RuntimeError(f"the task changed while the MPC dataset was being generated")
     _WORKER.clear()
     _WORKER["task"] = task
+
+
+def _solve_chunk_in_worker(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
+    """:func:`_solve_chunk` as a pool job: a worker whose parent died exits when the chunk stops."""
+    with worker_job():
+        return _solve_chunk(index, starts, gamma)
 
 
 def _solve_chunk(index: np.ndarray, starts: np.ndarray, gamma: float) -> dict:
@@ -201,7 +207,7 @@ def _run_pool(task, chunks, starts, gamma, pending, workers, write_part, bar) ->
                                    initializer=_init_worker,
                                    initargs=(task.source, task.hash, os.getpid(), stop_event))
         try:
-            futures = {pool.submit(_solve_chunk, chunks[k], starts[chunks[k]], gamma): k for k in pending}
+            futures = {pool.submit(_solve_chunk_in_worker, chunks[k], starts[chunks[k]], gamma): k for k in pending}
             waiting = set(futures)
             while waiting:
                 if STOP.is_set() and not stop_event.is_set():
