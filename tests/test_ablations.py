@@ -237,6 +237,33 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
     assert ablations.report(study, tmp_path / "third", timesteps=2048, ledgers=[ledger_path]) == []
 
 
+def test_training_skips_the_cells_a_ledger_holds_unless_retrain(tmp_path, monkeypatch):
+    from mbb_suite.experiments import sweep
+
+    study, results, table = _finished_s_and_a(tmp_path, config=True)
+    ablations.report(study, results)                                # writes the ledger: 20 seeds
+    shutil.rmtree(results / "ablations")                              # every cell is gone
+    trained = []
+    monkeypatch.setattr(sweep, "run_cells", lambda cfgs, *a, **k: trained.append(cfgs) or [])
+    ledger = ledger_lib.read_ledgers(ledger_lib.ledger_paths(results, False))
+    assert len(ledger) == 20
+    ablations.run(study, results, only=("S", "A"), ledger=ledger)
+    assert trained[-1] == []                                          # the ledger is their record
+    ablations.run(study, results, only=("S", "A"))
+    assert len(trained[-1]) == 20
+    ablations.run(study, results, only=("S", "A"), timesteps=2048, ledger=ledger)
+    assert len(trained[-1]) == 20                                     # another budget: another identity
+
+    # the CLI reads the results' own ledger and --ledger files; --retrain trains the recorded cells too
+    shipped = tmp_path / "shipped_seeds.csv"
+    shutil.move(results / "figures" / "ablations_seeds.csv", shipped)
+    args = ["ablations", "--study", str(tmp_path / "study.toml"), "--results", str(results), "--items", "S,A"]
+    assert cli.main(args + ["--ledger", str(shipped)]) == 0
+    assert trained[-1] == []
+    assert cli.main(args + ["--ledger", str(shipped), "--retrain"]) == 0
+    assert len(trained[-1]) == 20
+
+
 def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
     study, results, table = _finished_s_and_a(tmp_path, config=False)   # no config.json: no ledger rows
     first = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}

@@ -20,7 +20,7 @@ the same as the run without it).
 
 Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; an item with
 hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own ``item-<name>/``
-folder; finished cells are skipped, killed ones resume); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
+folder; finished cells are skipped, killed ones resume, and so are cells a ledger holds unless ``--retrain``); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
 only reads what has finished (an item with missing seeds says so); seeds whose cells are gone are read
 from the per-seed ledger (:mod:`mbb_suite.experiments.ledger`) that every report rewrites. ``--quick``: one seed, 512 PPO
 steps in 256-step iterations (TD3: 2,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite._io import UserError, check_int, write_text
-from mbb_suite.experiments.ledger import (ledger_cell, read_ledger, read_table, seed_result, write_ledger,
-                                          write_table)
+from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, read_ledger, read_ledgers, read_table, recorded,
+                                          seed_result, write_ledger, write_table)
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
@@ -211,15 +211,17 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
 
 
 def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: int | None = None,
-        seeds=None, only=None, workers: int | None = None, progress: bool = True) -> list[dict]:
-    """Train every cell of the study not finished yet (shared cells once), as a sweep."""
+        seeds=None, only=None, workers: int | None = None, progress: bool = True, ledger=None) -> list[dict]:
+    """Train every cell of the study not finished yet (shared cells once), as a sweep; a cell whose
+    seed ``ledger`` holds (:func:`~mbb_suite.experiments.ledger.recorded`) is not trained again."""
     from mbb_suite.experiments.sweep import run_cells
 
-    unique = {}
+    unique, root = {}, Path(results) / "ablations" / ("quick" if quick else "runs")
     for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
         for configs in per_variant.values():
             for cfg in configs:
-                unique.setdefault(str(cfg.run_dir()), cfg)
+                if not (ledger and recorded(cfg, root, ledger)):
+                    unique.setdefault(str(cfg.run_dir()), cfg)
     backend = "inline" if workers == 1 else "local"
     return run_cells(list(unique.values()), study.name, backend, workers, progress=progress)
 
@@ -303,9 +305,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     stem = "ablations_quick" if quick else "ablations"
     root = Path(results) / "ablations" / ("quick" if quick else "runs")
     own = figures / f"{stem}_seeds.csv"
-    ledger = {}
-    for path in ([own] if own.exists() else []) + [Path(p) for p in ledgers]:
-        ledger.update(read_ledger(path))
+    ledger = read_ledgers(ledger_paths(results, quick, ledgers))
     record, earlier = dict(ledger), {}
     for path in tables:
         earlier.update(read_table(path))
@@ -454,6 +454,8 @@ def add_ablations_parser(subparsers) -> None:
                    help="a per-seed ledger (e.g. docs/img/ablations/ablations_seeds.csv) to read the seeds "
                         "whose cells are not on disk from (repeatable; RESULTS/figures/ablations_seeds.csv "
                         "is always read)")
+    p.add_argument("--retrain", action="store_true",
+                   help="train the cells a ledger holds too (for their curves; by default their row is their record)")
     p.add_argument("--table", action="append", default=[], metavar="FILE",
                    help="an earlier ablations.csv whose rows stand in for items with no seed on disk or in a "
                         "ledger (repeatable; e.g. docs/img/ablations/ablations.csv)")
@@ -475,8 +477,9 @@ def _run_ablations(args) -> int:
             if not Path(path).is_file():
                 raise UserError(f"{flag}: no such file {path}")
     if not args.report:
+        ledger = None if args.retrain else read_ledgers(ledger_paths(args.results, args.quick, args.ledger))
         statuses = run(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
-                       workers=args.workers)
+                       workers=args.workers, ledger=ledger)
         failed = [s for s in statuses if s["status"] == "failed"]
         for s in failed:
             print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")

@@ -6,7 +6,8 @@ resolved task, the V^M's bytes, the budget, the hyper-parameters and the protoco
 change that arm: :func:`mbb_suite.experiments.cell.cell_identity`). A later report, on this or another
 machine, reads the seeds it cannot find on disk from it (and from any ``--ledger`` file), so a table
 survives the loss or deletion of its cells and a new item can be compared with an archived one. A cell
-whose settings changed has another identity: its archived seeds are not used.
+whose settings changed has another identity: its archived seeds are not used. Training skips a cell
+the ledgers hold (:func:`recorded`): its row is its record, unless ``--retrain`` asks for its curves.
 
 Items measured before the ledger existed survive only as rows of an earlier table (its
 ``ablations.csv``): :func:`read_table` reads them, and a report given ``--table FILE`` shows such an
@@ -59,6 +60,28 @@ def ledger_cell(cfg, root: "str | Path") -> str:
 
 def _optional_int(text: str) -> "int | None":
     return None if text == "" else int(text)
+
+
+def ledger_paths(results: "str | Path", quick: bool, extra=()) -> list[Path]:
+    """The results' own ledger (``RESULTS/figures/ablations[_quick]_seeds.csv``, where it exists) and
+    ``extra``, in the order a later file's entries win."""
+    own = Path(results) / "figures" / f"{'ablations_quick' if quick else 'ablations'}_seeds.csv"
+    return ([own] if own.exists() else []) + [Path(p) for p in extra]
+
+
+def read_ledgers(paths) -> dict:
+    """The entries of every ledger in ``paths`` (:func:`read_ledger`), a later file's winning."""
+    entries = {}
+    for path in paths:
+        entries.update(read_ledger(path))
+    return entries
+
+
+def recorded(cfg, root: "str | Path", ledger: dict) -> bool:
+    """Does ``ledger`` hold this cell's seed, under the cell's current identity?"""
+    from mbb_suite.experiments.cell import cell_identity
+
+    return (ledger_cell(cfg, root), cell_identity(cfg)) in ledger
 
 
 def read_ledger(path: "str | Path") -> dict:
