@@ -71,7 +71,14 @@ def test_the_import_reproduces_the_shipped_artifacts(fresh):
     a, b = value.load(fresh / reference.OUTPUTS["vi_mlp"]), value.load(REF_MLP)
     for (name, x), (_, y) in zip(sorted(a.model.state_dict().items()), sorted(b.model.state_dict().items())):
         assert torch.equal(x, y), name
-    assert a.metadata["fit"] == b.metadata["fit"] and a.metadata["vm_start"] == b.metadata["vm_start"]
+    # the fit's numbers come from the network's float32 forward pass, whose last bits depend on the
+    # CPU's matmul kernels (bit-equal weights gave r2 0.95237819686 here, 0.95237819812 where the
+    # artifact was built): equal to float32 rounding, the counts and texts exactly
+    for key in ("fit", "vm_start"):
+        for field, x in b.metadata[key].items():
+            y = a.metadata[key][field]
+            assert y == (pytest.approx(x, rel=1e-6) if isinstance(x, float) else x), (key, field)
+        assert a.metadata[key].keys() == b.metadata[key].keys()
     # a shipped artifact is only replaced with --force
     assert cli.main(["import-reference", "--out-dir", str(BASE)]) == 2
 
