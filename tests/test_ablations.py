@@ -237,7 +237,7 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
     assert ablations.report(study, tmp_path / "third", timesteps=2048, ledgers=[ledger_path]) == []
 
 
-def test_training_skips_the_cells_a_ledger_holds_unless_retrain(tmp_path, monkeypatch):
+def test_training_skips_the_cells_a_ledger_holds_unless_retrain(tmp_path, monkeypatch, capsys):
     from mbb_suite.experiments import sweep
 
     study, results, table = _finished_s_and_a(tmp_path, config=True)
@@ -249,6 +249,7 @@ def test_training_skips_the_cells_a_ledger_holds_unless_retrain(tmp_path, monkey
     assert len(ledger) == 20
     ablations.run(study, results, only=("S", "A"), ledger=ledger)
     assert trained[-1] == []                                          # the ledger is their record
+    assert "20 cells are in a ledger: not trained again" in capsys.readouterr().out
     ablations.run(study, results, only=("S", "A"))
     assert len(trained[-1]) == 20
     ablations.run(study, results, only=("S", "A"), timesteps=2048, ledger=ledger)

@@ -217,12 +217,16 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
     seed ``ledger`` holds (:func:`~mbb_suite.experiments.ledger.recorded`) is not trained again."""
     from mbb_suite.experiments.sweep import run_cells
 
-    unique, root = {}, Path(results) / "ablations" / ("quick" if quick else "runs")
+    unique, held, root = {}, set(), Path(results) / "ablations" / ("quick" if quick else "runs")
     for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
         for configs in per_variant.values():
             for cfg in configs:
-                if not (ledger and recorded(cfg, root, ledger)):
+                if ledger and recorded(cfg, root, ledger):
+                    held.add(str(cfg.run_dir()))
+                else:
                     unique.setdefault(str(cfg.run_dir()), cfg)
+    if held and progress:
+        print(f"{len(held)} cells are in a ledger: not trained again (--retrain trains them)", flush=True)
     backend = "inline" if workers == 1 else "local"
     return run_cells(list(unique.values()), study.name, backend, workers, progress=progress)
 
