@@ -301,6 +301,25 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
     assert "--table: no such file" in capsys.readouterr().err
 
 
+def test_a_table_written_before_the_kl_cuts_were_counted_is_read(tmp_path):
+    old = [f for f in ledger_lib.FIELDS if f not in ("kl_cut_per_seed", "archived")]   # the Dec 2026 300K table
+    path = tmp_path / "old.csv"
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, old)
+        writer.writeheader()
+        writer.writerow(dict(group="trap_goal", item="Tfull", kind="full", label="v1, paper", compare="", arm="baseline",
+                             seeds=5, of=5, success_per_seed="0.98 0.00 0.00 0.00 0.99", success_iqm=0.3267,
+                             success_lo=0.0, success_hi=0.9867, return_iqm=385.7, return_lo=87.7, return_hi=975.3,
+                             trap_per_seed="0.00 1.00 0.98 0.99 0.00", positive_from="163K 209K 197K 155K 140K",
+                             effect="", effect_lo="", effect_hi="", matters=""))
+    row = ledger_lib.read_table(path)[("Tfull", "baseline")]
+    assert row["kl_cut_per_seed"] == "" and row["success_iqm"] == pytest.approx(0.3267) and "effect" not in row
+    # a column every table has is still required
+    path.write_text(path.read_text().replace("success_iqm", "success_mean"))
+    with pytest.raises(UserError, match="missing column.*success_iqm"):
+        ledger_lib.read_table(path)
+
+
 def test_a_bad_ledger_names_the_file_and_line(tmp_path, capsys):
     bad = tmp_path / "ledger.csv"
     bad.write_text("cell,identity,success\n")

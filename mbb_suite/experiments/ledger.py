@@ -149,20 +149,22 @@ def write_table(path: "str | Path", rows: list[dict]) -> Path:
 
 TABLE_NUMBERS = ("success_iqm", "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "effect",
                  "effect_lo", "effect_hi")
-TABLE_FIELDS = ("item", "arm", "seeds", "of", "success_per_seed", "trap_per_seed", "positive_from",
-                "kl_cut_per_seed") + TABLE_NUMBERS
+TABLE_FIELDS = ("item", "arm", "seeds", "of", "success_per_seed", "trap_per_seed", "positive_from") + TABLE_NUMBERS
+TABLE_LATER = ("kl_cut_per_seed",)   # columns that tables written before them lack: read as "" (not recorded)
 
 
 def read_table(path: "str | Path") -> dict:
     """``{(item, arm): row}`` of an earlier report's ``ablations.csv``, its numbers parsed (an empty
     effect: the baseline's row, no effect). Its seeds cannot be checked against the cells' identities:
-    a report uses a row only for an item it has no seed of, and says so. A bad file raises
+    a report uses a row only for an item it has no seed of, and says so. A table written before the
+    KL cuts were counted has no ``kl_cut_per_seed``: its rows show none. A bad file raises
     ``UserError`` naming the file and line."""
     import math
 
     rows = {}
     for line, raw in _rows("table", path, TABLE_FIELDS, "an ablations.csv of `mbb-suite ablations`"):
-        row = {k: v for k, v in raw.items() if k not in TABLE_NUMBERS and k != "matters"}
+        row = {**dict.fromkeys(TABLE_LATER, ""),
+               **{k: v for k, v in raw.items() if k not in TABLE_NUMBERS and k != "matters"}}
         try:
             row["seeds"], row["of"] = int(raw["seeds"]), int(raw["of"])
             for k in TABLE_NUMBERS:
