@@ -132,13 +132,15 @@ class _ResetLog(TimeoutAsTruncation.__base__):
     def reset(self, **kwargs):
         before = self.env.unwrapped._steps
         out = self.env.reset(**kwargs)
-        self.log.append(((kwargs.get("options") or {}).get("keep_step_count", False), before,
+        options = kwargs.get("options") or {}
+        self.log.append(("keep_step_count" in options, options.get("keep_step_count"), before,
                          self.env.unwrapped._steps))
         return out
 
 
-@pytest.mark.parametrize("forced", [False, True])
+@pytest.mark.parametrize("forced", [False, True, "fresh"])
 def test_forced_reset_at_the_cut_keeps_the_step_counter(forced, monkeypatch):
+    """``true`` (the reference): reset at each cut, the counter carried over; ``"fresh"``: restarted."""
     made = []
     make = runner.envs.make
 
@@ -150,13 +152,14 @@ def test_forced_reset_at_the_cut_keeps_the_step_counter(forced, monkeypatch):
     monkeypatch.setattr(runner.envs, "make", logged)
     model, _, _ = _model("baseline", options={"forced_reset": forced})
     model.learn(3 * 128)
-    forced_resets = [entry for entry in made[-1].log if entry[0]]
+    forced_resets = [entry[1:] for entry in made[-1].log if entry[0]]
     if not forced:
         assert forced_resets == []
         return
     assert len(forced_resets) == 2                       # at the cuts before rollouts 2 and 3
-    for _, before, after in forced_resets:
-        assert after == before and before > 0            # the new episode keeps the counter
+    for keep, before, after in forced_resets:
+        assert before > 0 and keep is (forced is True)
+        assert after == (before if forced is True else 0)   # the new episode keeps the counter, or not
 
 
 def test_env_reset_can_keep_the_step_count():

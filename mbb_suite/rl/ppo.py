@@ -18,7 +18,7 @@ defaults it leaves bit-identical weights) plus the reference code's options (``m
 ``kl_stop`` skips an epoch's remaining minibatches once a minibatch's mean KL(old || new) reaches it;
 ``policy_loss="pg"`` is the reference's A2C objective -mean(A log pi) (no ratio, no clipping);
 ``forced_reset`` resets the env at every rollout cut (the cut episode is bootstrapped with V(s_cut),
-the env's step counter carried over); a features extractor with ``update`` (a running normaliser) is
+the env's step counter carried over; ``"fresh"``: restarted); a features extractor with ``update`` (a running normaliser) is
 updated with each rollout's observations before the update.
 
 An MBB run can also train a *ghost* V^pi (``policy_kwargs=dict(ghost_critic=True)``, as the
@@ -166,13 +166,15 @@ class MBBPPO(PPO):
     """
 
     def __init__(self, policy, env, *, variant: str = "baseline", value_model: torch.nn.Module | None = None,
-                 kl_stop: float | None = None, policy_loss: str = "clip", forced_reset: bool = False, **kwargs):
+                 kl_stop: float | None = None, policy_loss: str = "clip", forced_reset: "bool | str" = False, **kwargs):
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
         if (variant == "baseline") != (value_model is None):
             raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
         if policy_loss not in ("clip", "pg"):
             raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
+        if forced_reset not in (False, True, "fresh"):
+            raise ValueError(f"forced_reset must be False, True (keep the step counter) or 'fresh', got {forced_reset!r}")
         if kl_stop is not None and not kl_stop > 0:
             raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
         for key in ("target_kl", "clip_range_vf"):
@@ -262,9 +264,9 @@ class MBBPPO(PPO):
 
     def collect_rollouts(self, env, callback, rollout_buffer, n_rollout_steps: int) -> bool:
         """SB3's rollout collection; with ``forced_reset`` the env is first reset at the cut of the previous
-        rollout (not at the first one of a ``learn`` call), keeping its step counter."""
+        rollout (not at the first one of a ``learn`` call), keeping its step counter (``"fresh"``: not)."""
         if self.forced_reset and getattr(self, "_cut_pending", False):
-            env.set_options({"keep_step_count": True})
+            env.set_options({"keep_step_count": self.forced_reset is True})
             self._last_obs = env.reset()
             self._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         self._cut_pending = True

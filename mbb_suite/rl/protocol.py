@@ -17,7 +17,8 @@ option              ``fair`` (default)         ``paper`` (the reference code)
                                                (quadrotor), 0.05 (Trap-Goal)
 ``forced_reset``    ``false``                  ``true``: the env is reset at every rollout cut (1024 steps; the
                                                cut episode is bootstrapped with V(s_cut)), its step counter
-                                               carried over into the new episode
+                                               carried over into the new episode; ``"fresh"`` (an ablation,
+                                               in no protocol): the same reset with the counter restarted
 ``vf_coef``         0.5 (SB3)                  1.0
 ``vm_source``       ``suite``: our V^M (D6)    ``reference``: the car's VI V^M is the network the paper's runs
                                                loaded (``baselines/vm_vi_car_reference.pt``, 0.93 per 0.6 s
@@ -72,8 +73,8 @@ def check(protocol: str, options: dict) -> None:
             if value not in CHOICES[key]:
                 raise UserError(f"protocol option {key}: expected one of {list(CHOICES[key])}, got {value!r}")
         elif key == "forced_reset":
-            if not isinstance(value, bool):
-                raise UserError(f"protocol option forced_reset: expected true or false, got {value!r}")
+            if not isinstance(value, bool) and value != "fresh":
+                raise UserError(f"protocol option forced_reset: expected true, false or 'fresh', got {value!r}")
         elif key == "kl_stop":
             if value not in ("none", "auto") and not _positive(value):
                 raise UserError(f"protocol option kl_stop: expected 'none', 'auto' or a KL > 0, got {value!r}")
