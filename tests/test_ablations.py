@@ -279,11 +279,12 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
     assert {r["item"] for r in ablations.report(study, results)} == {"A"}
     again = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
     _same_table(first, again, digits=4)
-    assert again[("S", "vi-fixed")]["archived"] == "table" and again[("A", "vi-fixed")]["archived"] == 0
+    assert again[("S", "vi-fixed")]["source"] == "table" and again[("A", "vi-fixed")]["source"] == "cells"
+    assert again[("S", "vi-fixed")]["archived"] == 0 and again[("A", "vi-fixed")]["archived"] == 0
     assert again[("A", "vi-fixed")]["matters"] == "yes"
     assert "5/5 (earlier table)" in (results / "figures" / "ablations.md").read_text()
     with (results / "figures" / "ablations.csv").open() as fh:
-        assert [r["archived"] for r in csv.DictReader(fh)] == ["table", "table", "0", "0"]
+        assert [(r["source"], r["archived"]) for r in csv.DictReader(fh)] == [("table", "0")] * 2 + [("cells", "0")] * 2
 
     # an item with seeds of its own never takes the table's rows, even fewer of them
     shutil.rmtree(table["A"]["vi-fixed"][4].run_dir())
@@ -302,7 +303,7 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
 
 
 def test_a_table_written_before_the_kl_cuts_were_counted_is_read(tmp_path):
-    old = [f for f in ledger_lib.FIELDS if f not in ("kl_cut_per_seed", "archived")]   # the Dec 2026 300K table
+    old = [f for f in ledger_lib.FIELDS if f not in ("kl_cut_per_seed", "archived", "source")]   # the Dec 2026 300K table
     path = tmp_path / "old.csv"
     with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, old)

@@ -38,8 +38,8 @@ import numpy as np
 
 from mbb_suite._io import UserError, check_int, write_text
 from mbb_suite.experiments.ablations_table import markdown, plot
-from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, read_ledger, read_ledgers, read_table, recorded,
-                                          seed_result, write_ledger, write_table)
+from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, own_ledger, read_ledger, read_ledgers, read_table,
+                                          recorded, seed_result, write_ledger, write_table)
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
@@ -185,12 +185,17 @@ def compared_with(study: Study, item: Item) -> Item | None:
     return matches[0] if matches else None
 
 
+def cells_root(results: "str | Path", quick: bool = False) -> Path:
+    """Where the study's cells live: ``RESULTS/ablations/runs`` (``quick``: ``RESULTS/ablations/quick``)."""
+    return Path(results) / "ablations" / ("quick" if quick else "runs")
+
+
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
           seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
     """``{item name: {variant: [RunConfig per seed]}}`` of the study (``only``: these items)."""
     from mbb_suite.experiments.cell import RunConfig
 
-    out = str(Path(results) / "ablations" / ("quick" if quick else "runs"))
+    out = str(cells_root(results, quick))
     chosen = [study.item(n) for n in only] if only else list(study.items)
     table = {}
     for item in chosen:
@@ -217,7 +222,7 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
     seed ``ledger`` holds (:func:`~mbb_suite.experiments.ledger.recorded`) is not trained again."""
     from mbb_suite.experiments.sweep import run_cells
 
-    unique, held, root = {}, set(), Path(results) / "ablations" / ("quick" if quick else "runs")
+    unique, held, root = {}, set(), cells_root(results, quick)
     for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
         for configs in per_variant.values():
             for cfg in configs:
@@ -308,8 +313,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     table = cells(study, results, quick, timesteps, seeds, only)
     figures = Path(results) / "figures"
     stem = "ablations_quick" if quick else "ablations"
-    root = Path(results) / "ablations" / ("quick" if quick else "runs")
-    own = figures / f"{stem}_seeds.csv"
+    root, own = cells_root(results, quick), own_ledger(results, quick)
     ledger = read_ledgers(ledger_paths(results, quick, ledgers))
     record, earlier = dict(ledger), {}
     for path in tables:
@@ -326,7 +330,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             old = [earlier.get((item.name, v)) for v in (base_variant, mbb_variant)]
             if all(old) and "effect" in old[1]:
                 compare = compared_with(study, item)
-                rows += [{**r, "group": item.group, "kind": item.kind, "label": item.label, "archived": "table",
+                rows += [{**r, "group": item.group, "kind": item.kind, "label": item.label, "archived": 0, "source": "table",
                           "compare": compare.name if compare else ""} for r in old]
                 effects[item.name] = (old[1]["effect"], old[1]["effect_lo"], old[1]["effect_hi"])
             continue
@@ -339,7 +343,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             success, returns = arm.success, arm.returns
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
                    "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
-                   "arm": variant, "seeds": len(success), "of": arm.asked, "archived": arm.archived,
+                   "arm": variant, "seeds": len(success), "of": arm.asked, "archived": arm.archived, "source": "cells",
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
                    "trap_per_seed": " ".join(f"{v:.2f}" for v in arm.trap),
                    "positive_from": _steps(arm.crossing),

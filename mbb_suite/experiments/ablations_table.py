@@ -43,7 +43,7 @@ def markdown(study, rows: list[dict]) -> str:
             effect = _ci(r["effect"], r["effect_lo"], r["effect_hi"]) if "effect" in r else ""
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             cuts = f"{r['kl_cut_per_seed'] or '—'} | " if kl else ""
-            archived = (" (earlier table)" if r.get("archived") == "table"
+            archived = (" (earlier table)" if r.get("source") == "table"
                         else f" ({r['archived']} archived)" if r.get("archived") else "")
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']}{archived} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "

@@ -62,10 +62,15 @@ def _optional_int(text: str) -> "int | None":
     return None if text == "" else int(text)
 
 
+def own_ledger(results: "str | Path", quick: bool = False) -> Path:
+    """The ledger a report of the results in ``results`` writes: ``RESULTS/figures/ablations[_quick]_seeds.csv``."""
+    return Path(results) / "figures" / f"{'ablations_quick' if quick else 'ablations'}_seeds.csv"
+
+
 def ledger_paths(results: "str | Path", quick: bool, extra=()) -> list[Path]:
-    """The results' own ledger (``RESULTS/figures/ablations[_quick]_seeds.csv``, where it exists) and
-    ``extra``, in the order a later file's entries win."""
-    own = Path(results) / "figures" / f"{'ablations_quick' if quick else 'ablations'}_seeds.csv"
+    """The results' own ledger (:func:`own_ledger`, where it exists) and ``extra``, in the order a later
+    file's entries win."""
+    own = own_ledger(results, quick)
     return ([own] if own.exists() else []) + [Path(p) for p in extra]
 
 
@@ -129,7 +134,10 @@ def write_ledger(path: "str | Path", entries: dict) -> Path:
 
 FIELDS = ["group", "item", "kind", "label", "compare", "arm", "seeds", "of", "success_per_seed", "success_iqm",
           "success_lo", "success_hi", "return_iqm", "return_lo", "return_hi", "trap_per_seed", "positive_from",
-          "kl_cut_per_seed", "effect", "effect_lo", "effect_hi", "matters", "archived"]   # ablations.csv
+          "kl_cut_per_seed", "effect", "effect_lo", "effect_hi", "matters", "archived", "source"]   # ablations.csv
+# archived: how many of the row's seeds this report read from a ledger (their cells not on disk); source:
+# "cells" (the row was computed from cells and ledger seeds) or "table" (an earlier table's row, reused as it
+# is; tables written before this column said "table" under archived)
 
 
 def write_table(path: "str | Path", rows: list[dict]) -> Path:
