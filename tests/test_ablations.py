@@ -64,6 +64,32 @@ def test_the_shipped_study_reads_and_shares_cells(tmp_path):
     assert a2c.run_dir() != a2c_08.run_dir() and "item-T-a2c" in str(a2c.run_dir())
 
 
+def test_an_item_can_bring_its_own_vm(tmp_path):
+    """``vm``: the MBB arm's artifact (relative to the study file), checked against the item's task; the
+    item's MBB cells get their own folder, its baseline is shared."""
+    shutil.copy(data_dir("baselines") / "vm_vi_car.pt", tmp_path / "own.pt")
+    path = tmp_path / "study.toml"
+    own_item = '[[items]]\nname = "C"\ngroup = "car"\nkind = "add"\ntask = "car_v0"\nvm = "own.pt"\n'
+    path.write_text(SMALL + own_item)   # C: the start's settings, its own V^M
+    study = ablations.load_study(path)
+    assert study.item("C").vm == str(tmp_path / "own.pt") and study.item("S").vm is None
+    table = ablations.cells(study, tmp_path / "results")
+    own, start = table["C"]["vi-fixed"][0], table["S"]["vi-fixed"][0]
+    assert own.vm == str(tmp_path / "own.pt") and start.vm is None and table["C"]["baseline"][0].vm is None
+    assert own.run_dir() != start.run_dir() and "item-C" in str(own.run_dir())
+    assert table["C"]["baseline"][0].run_dir() == table["S"]["baseline"][0].run_dir()
+    assert cell_lib.cell_vm_path(own, own.load_task(), 0.998) == str(tmp_path / "own.pt")
+    assert cell_lib.cell_identity(own) == cell_lib.cell_identity(start)   # the same bytes: the same training
+
+    path.write_text(SMALL + own_item.replace("own.pt", "missing.pt"))
+    with pytest.raises(TaskError, match=r"vm.*no such V\^M artifact"):
+        ablations.load_study(path)
+    shutil.copy(data_dir("baselines") / "vm_vi_quadrotor.pt", tmp_path / "own.pt")   # another task's
+    path.write_text(SMALL + own_item)
+    with pytest.raises(TaskError, match=r"items\[3\] \(C\): field 'vm'.*value_hash"):
+        ablations.load_study(path)
+
+
 def test_bad_study_files_name_the_field(tmp_path):
     cases = [
         (SMALL.replace('kind = "start"', 'kind = "begin"'), "items[0].kind"),

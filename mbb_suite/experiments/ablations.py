@@ -61,6 +61,7 @@ class Item:
     lam: float = 0.95
     compare: str | None = None     # the item whose effect this one is compared with
     overrides: dict = field(default_factory=dict)
+    vm: str | None = None          # the MBB arm's V^M artifact (resolved path) in place of the task's default
 
 
 @dataclass(frozen=True)
@@ -145,16 +146,28 @@ def load_study(path: "str | Path") -> Study:
         overrides = t._raw("overrides", {})
         if not isinstance(overrides, dict):
             raise t.error("overrides", f"expected a table of PPO hyper-parameters, got {overrides!r}")
+        vm = t.string("vm", None) if "vm" in t.table else None
+        if vm is not None:   # relative to the study file's folder (baselines/ for the shipped study)
+            vm = str(Path(vm) if Path(vm).is_absolute() else Path(path).parent / vm)
+            if not Path(vm).is_file():
+                raise t.error("vm", f"no such V^M artifact: {vm}")
         item = Item(item_name, group, kind, t.string("label", item_name), t.string("task"), tuple(sets),
                     t.string("protocol", "fair"), dict(options) if isinstance(options, dict) else options,
                     t.number("lam", lam), t.string("compare", None) if "compare" in t.table else None,
-                    dict(overrides))
+                    dict(overrides), vm)
         t.done()
         try:
-            RunConfig(task=item.task, task_set=item.task_set, algo=groups[group].algo, lam=item.lam,
-                      protocol=item.protocol, protocol_options=item.options)
+            cfg = RunConfig(task=item.task, task_set=item.task_set, algo=groups[group].algo, lam=item.lam,
+                            protocol=item.protocol, protocol_options=item.options)
         except UserError as exc:
             raise TaskError(f"{path}: items[{k}] ({item_name}): {exc}") from None
+        if vm is not None:   # the artifact must be one for this item's task (its rays see the item's world)
+            from mbb_suite import value
+
+            try:
+                value.check_metadata(value.read_metadata(vm), vm, cfg.load_task())
+            except (ValueError, OSError) as exc:
+                raise TaskError(f"{path}: items[{k}] ({item_name}): field 'vm': {exc}") from None
         items.append(item)
     r.done()
     names = [i.name for i in items]
@@ -203,12 +216,15 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
         steps = QUICK["timesteps"][group.algo] if quick else (timesteps or group.timesteps)
         overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
         chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
-        # hyper-parameter overrides are not part of a cell's name: such an item gets its own folder
-        item_out = str(Path(out) / f"item-{item.name}") if item.overrides else out
+        # hyper-parameter overrides and an item's own V^M are not part of a cell's name: such an item gets
+        # its own folder (a V^M only for its MBB arm; the baseline does not read it)
+        item_out = str(Path(out) / f"item-{item.name}")
         table[item.name] = {
             variant: [RunConfig(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
-                                lam=item.lam if group.algo == "ppo" else 1.0, seed=seed,
-                                timesteps=steps, out=item_out, eval_every=study.eval_every, eval_episodes=1,
+                                lam=item.lam if group.algo == "ppo" else 1.0, seed=seed, timesteps=steps,
+                                out=item_out if item.overrides or (item.vm and variant != "baseline") else out,
+                                vm=item.vm if variant != "baseline" else None,
+                                eval_every=study.eval_every, eval_episodes=1,
                                 ghost_critic=study.ghost_critic, protocol=item.protocol,
                                 protocol_options=dict(item.options), overrides=dict(overrides))
                       for seed in chosen_seeds]
