@@ -173,7 +173,7 @@ class MBBPPO(PPO):
             raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
         if policy_loss not in ("clip", "pg"):
             raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
-        if forced_reset not in (False, True, "fresh"):
+        if not (isinstance(forced_reset, bool) or forced_reset == "fresh"):   # not 0/1: the counter rule reads `is True`
             raise ValueError(f"forced_reset must be False, True (keep the step counter) or 'fresh', got {forced_reset!r}")
         if kl_stop is not None and not kl_stop > 0:
             raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
