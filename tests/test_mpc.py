@@ -3,7 +3,8 @@ closed-loop MPCPolicy in the MuJoCo envs, and the ``mbb-suite mpc`` data command
 
 The 20-episode closed-loop checks (car >= 90 %, quadrotors and Trap-Goal >= 80 %) take several minutes on a small
 machine; they are marked ``slow`` and run with ``make test-slow`` (``pytest -m slow``). By default a
-5-episode version of each runs with the same thresholds.
+5-episode version of each v1 task's check runs with the same thresholds; the v0 tasks' 5-episode checks
+(the same solver and policy, other task files; 2-4 min together) are ``slow`` too.
 """
 
 import argparse
@@ -151,10 +152,12 @@ def test_mpc_policy_car_5_episodes():
     _check(_closed_loop("car", range(5)), 0.9)
 
 
+@SLOW
 def test_mpc_policy_car_v0_5_episodes():
     _check(_closed_loop("car_v0", range(5)), 0.9)
 
 
+@SLOW
 def test_mpc_policy_quadrotor_v0_5_episodes():
     """The appendix expert in the v0 quadrotor (the v0 full system is the reduced model)."""
     _check(_closed_loop("quadrotor_v0", range(5)), 0.8)

@@ -23,7 +23,7 @@ hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own `
 folder; finished cells are skipped, killed ones resume, and so are cells a ledger holds unless ``--retrain``); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
 only reads what has finished (an item with missing seeds says so); seeds whose cells are gone are read
 from the per-seed ledger (:mod:`mbb_suite.experiments.ledger`) that every report rewrites. ``--quick``: one seed, 512 PPO
-steps in 256-step iterations (TD3: 2,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
+steps in 256-step iterations (TD3: 1,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --
 the whole pipeline in a few minutes.
 """
 
@@ -43,7 +43,7 @@ from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, own_ledger,
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 
 KINDS = ("start", "add", "full", "leave-one-out")
-QUICK = {"timesteps": {"ppo": 512, "td3": 2000}, "overrides": {"ppo": {"n_steps": 256, "batch_size": 64},
+QUICK = {"timesteps": {"ppo": 512, "td3": 1000}, "overrides": {"ppo": {"n_steps": 256, "batch_size": 64},
                                          "td3": {"learning_starts": 256, "batch_size": 64}}}
 BOOTSTRAP = 2000
 
@@ -203,6 +203,15 @@ def cells_root(results: "str | Path", quick: bool = False) -> Path:
     return Path(results) / "ablations" / ("quick" if quick else "runs")
 
 
+def _own_folder(item: Item, variant: str) -> bool:
+    """Whether this arm of the item trains in the item's own folder (``item-NAME/``), not the shared one.
+
+    A cell's folder name carries its task, arm, lambda, protocol and options, but not hyper-parameter
+    overrides or an item's own V^M: an item with overrides gets its own folder for every arm, one with
+    its own V^M for its MBB arms only (the baseline does not read a V^M, so it stays shared)."""
+    return bool(item.overrides) or (item.vm is not None and variant != "baseline")
+
+
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
           seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
     """``{item name: {variant: [RunConfig per seed]}}`` of the study (``only``: these items)."""
@@ -216,13 +225,10 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
         steps = QUICK["timesteps"][group.algo] if quick else (timesteps or group.timesteps)
         overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
         chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
-        # hyper-parameter overrides and an item's own V^M are not part of a cell's name: such an item gets
-        # its own folder (a V^M only for its MBB arm; the baseline does not read it)
-        item_out = str(Path(out) / f"item-{item.name}")
         table[item.name] = {
             variant: [RunConfig(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
                                 lam=item.lam if group.algo == "ppo" else 1.0, seed=seed, timesteps=steps,
-                                out=item_out if item.overrides or (item.vm and variant != "baseline") else out,
+                                out=str(Path(out) / f"item-{item.name}") if _own_folder(item, variant) else out,
                                 vm=item.vm if variant != "baseline" else None,
                                 eval_every=study.eval_every, eval_episodes=1,
                                 ghost_critic=study.ghost_critic, protocol=item.protocol,
