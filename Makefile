@@ -12,10 +12,13 @@ export MUJOCO_GL ?= egl
 # tasks and the `paper` protocol (the reference code's training machinery): PROTOCOL=fair and V0=1 switch;
 # TASKS=car (comma-separated) runs only those panels of a target with several tasks (fig2, table1, fig4, fig7),
 # into RESULTS/figures/NAME_TASKS.* (e.g. fig4_car.png): the whole figure is not overwritten.
+# OPTIONS="forced_reset=fresh" (space-separated KEY=VALUE) flips protocol options on top of PROTOCOL, into
+# NAME[_TASKS]_KEY-VALUE.* (e.g. fig4_car_forced_reset-fresh.png).
 RESULTS ?= $(if $(QUICK),results/quick,results)
 FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
 	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
-	$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(V0),--v0) $(if $(TASKS),--tasks $(TASKS))
+	$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(V0),--v0) $(if $(TASKS),--tasks $(TASKS)) \
+	$(foreach o,$(OPTIONS),--option $(o))
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)

@@ -275,6 +275,39 @@ def test_tasks_runs_only_those_panels_of_a_target(quick, monkeypatch):
     assert (quick / "figures" / "fig4.png").read_bytes() == whole
 
 
+def test_an_option_trains_its_own_cells_into_its_own_figure(quick):
+    """``--option forced_reset=fresh`` on fig4's car panel: other cells (the option in their config),
+    NAME_TASKS_KEY-VALUE.* beside the protocol's own panel, which stays as it was."""
+    from mbb_suite.experiments.paper import Budget
+
+    panel = (quick / "figures" / "fig4_car.png")
+    if not panel.exists():
+        paper.make_target("fig4", quick, Budget(quick=True, tasks=("car",)), workers=1)
+    before = panel.read_bytes()
+    png = paper.make_target("fig4", quick, Budget(quick=True, tasks=("car",), options={"forced_reset": "fresh"}),
+                            workers=1)
+    assert png == quick / "figures" / "fig4_car_forced_reset-fresh.png"
+    meta = json.loads(png.with_suffix(".json").read_text())
+    assert meta["options"] == {"forced_reset": "fresh"} and "paper protocol with forced_reset = fresh" in meta["budget"]
+    own = json.loads(panel.with_suffix(".json").read_text())["cells"]
+    assert len(meta["cells"]) == len(own) and not set(meta["cells"]) & set(own)
+    for cell in meta["cells"]:
+        for config in Path(cell).glob("seed*/config.json"):
+            assert json.loads(config.read_text())["protocol"]["options"] == {"forced_reset": "fresh"}
+    assert panel.read_bytes() == before
+
+
+def test_a_bad_option_is_refused_naming_it(capsys):
+    from mbb_suite._io import UserError
+    from mbb_suite.experiments.paper import Budget
+
+    with pytest.raises(UserError, match="forced_reset"):
+        Budget(options={"forced_reset": 1})
+    assert cli.main(["figure", "fig4", "--quick", "--option", "no_such_option=1"]) == 2
+    assert "'no_such_option' is unknown" in capsys.readouterr().err
+    assert Budget(options={"kl_stop": 0.5, "forced_reset": True}).stem("fig4") == "fig4_forced_reset-true_kl_stop-0.5"
+
+
 def test_tasks_filter_names_the_task_before_v0_and_the_cli_checks_it(capsys):
     from mbb_suite.experiments.paper import Budget
     from mbb_suite.experiments.paper.common import _sweeps
@@ -291,6 +324,9 @@ def test_make_passes_tasks_to_the_figure_command(tmp_path):
     out = subprocess.run(["make", "-n", "-C", str(ROOT), "fig4", "TASKS=car", f"RESULTS={tmp_path}"],
                          capture_output=True, text=True, check=True).stdout
     assert "--tasks car" in out
+    out = subprocess.run(["make", "-n", "-C", str(ROOT), "fig4", "OPTIONS=forced_reset=fresh kl_stop=none",
+                          f"RESULTS={tmp_path}"], capture_output=True, text=True, check=True).stdout
+    assert "--option forced_reset=fresh --option kl_stop=none" in out
 
 
 def test_a_figure_title_is_wrapped_to_the_figure_width(tmp_path):

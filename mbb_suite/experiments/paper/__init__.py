@@ -82,6 +82,9 @@ def add_figure_parser(subparsers) -> None:
     p.add_argument("--protocol", default="paper", help="training machinery: paper (the reference's, default) | fair")
     p.add_argument("--v0", action="store_true", help="the v0 tasks (car_v0, quadrotor_v0, trap_goal_v0)")
     p.add_argument("--tasks", help="only these of the target's tasks (its panels), comma-separated, e.g. car")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="flip one protocol option on top of --protocol (repeatable), e.g. --option forced_reset=fresh; "
+                        "the figure is written as NAME_KEY-VALUE.* beside the protocol's own")
     p.set_defaults(func=_run_figure)
 
 
@@ -92,7 +95,9 @@ def _run_figure(args) -> int:
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else ()
     if args.tasks is not None and (not tasks or not all(tasks)):
         raise UserError(f"--tasks {args.tasks!r}: expected comma-separated task names, e.g. car,quadrotor")
-    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks)
+    from mbb_suite.experiments.cell import parse_options
+
+    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks, parse_options(args.option))
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         png = make_target(name, args.results, budget, args.workers)

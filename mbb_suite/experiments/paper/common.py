@@ -29,15 +29,26 @@ class Budget:
     protocol: str = "paper"      # the training machinery (mbb_suite.rl.protocol): the reference's by default
     v0: bool = False             # the v0 tasks (car_v0, ...) instead of the v1 ones
     tasks: tuple = ()            # only these of a target's tasks (its panels), e.g. ("car",); () = all
+    options: tuple = ()          # protocol options flipped on top of the protocol, e.g. {"forced_reset": "fresh"}
+                                 # (a dict or (key, value) pairs; kept sorted)
 
     def __post_init__(self) -> None:
         from mbb_suite._io import check_choice, check_int
-        from mbb_suite.rl.protocol import PROTOCOLS
+        from mbb_suite.rl.protocol import PROTOCOLS, check
 
         check_int("--timesteps", self.timesteps, 1, optional=True)
         check_int("--seeds", self.seeds, 1, optional=True)
         check_choice("--protocol", self.protocol, tuple(PROTOCOLS))
+        options = dict(self.options)
+        check(self.protocol, options)
         object.__setattr__(self, "tasks", tuple(self.tasks))
+        object.__setattr__(self, "options", tuple(sorted(options.items())))
+
+    def stem(self, target: str) -> str:
+        """The target's file name under this budget: ``fig4``, ``fig4_car`` (``tasks``),
+        ``fig4_car_forced_reset-fresh`` (``options``), so that a part or a variant of a figure does not
+        overwrite the whole."""
+        return "_".join((target, *self.tasks, *(f"{k}-{_option_text(v)}" for k, v in self.options)))
 
     @property
     def label(self) -> str:
@@ -47,6 +58,8 @@ class Budget:
         """The budget in words; ``seeds_run`` (the seeds a target actually used) replaces the default
         count, which is the sweep files' (5 for the paper's curves, 1 for fig6)."""
         setting = f"{'v0' if self.v0 else 'v1'} tasks, {self.protocol} protocol"
+        if self.options:
+            setting += " with " + ", ".join(f"{k} = {_option_text(v)}" for k, v in self.options)
         if self.tasks:
             setting += f"; only {', '.join(self.tasks)}"
         if self.quick:
@@ -57,8 +70,9 @@ class Budget:
         return f"budget: {steps} x {seeds}; {setting}"
 
     def apply(self, sweep):
-        """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol, v0 tasks)."""
-        changes = {"protocol": self.protocol}
+        """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol and its
+        options on top of the sweep file's, v0 tasks)."""
+        changes = {"protocol": self.protocol, "protocol_options": {**sweep.protocol_options, **dict(self.options)}}
         tasks = sweep.tasks
         if self.tasks:
             tasks = tuple(t for t in tasks if _task_name(t) in self.tasks)
@@ -77,6 +91,11 @@ class Budget:
         if self.seeds:
             changes["seeds"] = tuple(range(self.seeds))
         return replace(sweep, **changes)
+
+
+def _option_text(value) -> str:
+    """An option's value as written in TOML and on the command line: ``true``, ``fresh``, ``0.5``."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def _task_name(entry) -> str:
@@ -167,11 +186,12 @@ def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colo
 def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,
             cells: list[str], extra: dict | None = None) -> Path:
     """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json (``--tasks``: NAME_TASKS.*,
-    e.g. ``fig4_quadrotor.png``, so that drawing some panels does not overwrite the whole figure)."""
+    e.g. ``fig4_quadrotor.png``, so that drawing some panels does not overwrite the whole figure; ``--option``:
+    NAME[_TASKS]_KEY-VALUE.*, e.g. ``fig4_car_forced_reset-fresh.png``, beside the protocol's own figure)."""
     from mbb_suite._io import write_text
     from mbb_suite.experiments.figures import save_figure, wrap_title
 
-    target, name = name, "_".join((name, *budget.tasks))
+    target, name = name, budget.stem(name)
 
     seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
     label = budget.label_for(seeds_run)
@@ -180,7 +200,7 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
     png = save_figure(fig, out_dir / f"{name}.png")
     _write_csv(out_dir / f"{name}.csv", fields, rows)
     meta = {"target": target, "budget": label, "timesteps": budget.timesteps, "seeds": budget.seeds or seeds_run,
-            "quick": budget.quick, "cells": cells, "wall_s": round(time.time() - started, 1), **(extra or {})}
+            "quick": budget.quick, "protocol": budget.protocol, "options": dict(budget.options), "cells": cells, "wall_s": round(time.time() - started, 1), **(extra or {})}
     write_text(out_dir / f"{name}.json", json.dumps(meta, indent=2))
     return png
 

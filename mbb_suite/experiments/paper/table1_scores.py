@@ -64,7 +64,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
         rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
                      "success_iqm_high": high})   # returns have no common scale across tasks: left empty
     out_dir = results / "figures"
-    markdown = out_dir / f"{'_'.join(('table1', *budget.tasks))}.md"   # as _finish names the rest
+    markdown = out_dir / f"{budget.stem('table1')}.md"   # as _finish names the rest
     _markdown_table(markdown, rows, budget)
     groups = [*sweep.tasks, "all"]
     fig, axes = _subplots(1, len(groups), (4, 3.2), sharey=True)
