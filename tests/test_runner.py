@@ -105,6 +105,26 @@ def test_snapshots_replays_and_trap_columns(tmp_path):
     assert found["/advantage"] == summary["steps"][0]
 
 
+def test_a_run_replays_on_the_task_it_trained_on(tmp_path):
+    """``replay --run`` reads the task from the run's config.json: with its ``--set`` overrides, and
+    after the task file has moved; a task that is not the recorded one (hash) is refused."""
+    from mbb_suite.task import TaskError
+    from mbb_suite.viz.training import recorded_task, replay_run
+
+    run_dir = runner.train(_cfg(tmp_path, timesteps=256, task_set=("timing.max_steps=7",)))
+    config = json.loads((run_dir / "config.json").read_text())
+    task_file = config["task_file"]
+    config["task_file"] = str(tmp_path / "moved" / "car.toml")          # the checkout it trained in is gone
+    (run_dir / "config.json").write_text(json.dumps(config))
+    summary = replay_run(run_dir, episodes=3, seed=0)
+    assert max(summary["steps"]) <= 7 and "timeout" in summary["events"]   # car episodes run to 300 steps otherwise
+    # a run recorded before the resolved TOML was: the task file with the recorded overrides
+    older = {k: v for k, v in config.items() if k != "task_toml"} | {"task_file": task_file}
+    assert recorded_task(older, run_dir).hash == config["task_hash"]
+    with pytest.raises(TaskError, match="task_hash"):
+        recorded_task(older | {"task_overrides": []}, run_dir)
+
+
 def test_a_results_folder_holds_one_budget(tmp_path):
     runner.train(_cfg(tmp_path, timesteps=512))
     with pytest.raises(ValueError, match="holds a run with 512 steps"):

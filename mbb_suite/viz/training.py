@@ -135,6 +135,20 @@ def record_training_evaluation(model, task: task_lib.Task, run_dir: "str | Path"
     return write_training_recording(run_dir, task)
 
 
+def recorded_task(config: dict, run_dir: "str | Path") -> "task_lib.Task":
+    """The task a run trained on, from its ``config.json``: the resolved TOML it recorded (its ``--set``
+    overrides applied; the task file may have moved or changed since), else (older runs) the task file
+    with the recorded overrides. Refused (``TaskError``) when it is not the recorded task (hash)."""
+    if config.get("task_toml"):
+        task = task_lib.load(config["task_toml"])
+    else:
+        task = task_lib.load(config["task_file"], config.get("task_overrides", ()))
+    if config.get("task_hash") and task.hash != config["task_hash"]:
+        raise task_lib.TaskError(f"{run_dir}: config.json field 'task_hash': the task read back "
+                                 f"({config['task_file']}) is not the one the run trained on")
+    return task
+
+
 def replay_run(run_dir: "str | Path", episodes: int = 3, seed: int = 0, out: "str | Path | None" = None) -> dict:
     """Re-render a trained run (``model.zip``, else its checkpoint) with its values into an ``.rrd``."""
     from mbb_suite.experiments.policies import ModelPolicy
@@ -144,7 +158,7 @@ def replay_run(run_dir: "str | Path", episodes: int = 3, seed: int = 0, out: "st
     if not config_path.exists():
         raise FileNotFoundError(f"{run_dir}: not a training run (no config.json)")
     config = json.loads(config_path.read_text())
-    task = task_lib.load(config["task_file"])
+    task = recorded_task(config, run_dir)
     model_path = run_dir / "model.zip" if (run_dir / "model.zip").exists() else run_dir / "checkpoint.zip"
     model = ModelPolicy(model_path).model
     records = evaluation_episodes(model, task, episodes, seed)
