@@ -312,10 +312,20 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
     with (results / "figures" / "ablations.csv").open() as fh:
         assert [(r["source"], r["archived"]) for r in csv.DictReader(fh)] == [("table", "0")] * 2 + [("cells", "0")] * 2
 
-    # an item with seeds of its own never takes the table's rows, even fewer of them
+    # an item with seeds of its own in both arms never takes the table's rows, even fewer of them
     shutil.rmtree(table["A"]["vi-fixed"][4].run_dir())
     partial = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
     assert partial[("A", "vi-fixed")]["seeds"] == 4 and partial[("A", "vi-fixed")]["archived"] == 0
+    # but with one arm that has none (its baseline retrained, its MBB arm not yet) both rows are the table's
+    shutil.rmtree(table["A"]["vi-fixed"][0].run_dir().parent)
+    assert len(table["A"]["baseline"]) == 5 and all((c.run_dir() / "DONE").exists() for c in table["A"]["baseline"])
+    one_arm = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
+    assert {one_arm[("A", v)]["source"] for v in ("baseline", "vi-fixed")} == {"table"}
+    _same_table({k: v for k, v in first.items() if k[0] == "A"}, {k: v for k, v in one_arm.items() if k[0] == "A"},
+                digits=4)
+    # without an earlier row for it, the arm that has seeds is reported alone
+    alone = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
+    assert alone[("A", "baseline")]["seeds"] == 5 and alone[("A", "vi-fixed")]["seeds"] == 0
 
     bad = tmp_path / "bad.csv"
     bad.write_text("item,arm\nS,baseline\n")

@@ -330,8 +330,9 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
     returns the rows. Seeds not finished on disk are read from the ledger
     ``RESULTS/figures/ablations[_quick]_seeds.csv`` and the ``ledgers`` files where they are there;
-    the ledger is then rewritten with every seed it held plus those finished on disk. An item with no
-    seed at all takes its rows from the earlier tables ``tables`` (:func:`read_table`) where they have it."""
+    the ledger is then rewritten with every seed it held plus those finished on disk. An item with an arm
+    that has no seed (on disk or in a ledger) takes both its rows from the earlier tables ``tables``
+    (:func:`read_table`) where they have it."""
     table = cells(study, results, quick, timesteps, seeds, only)
     figures = Path(results) / "figures"
     stem = "ablations_quick" if quick else "ablations"
@@ -348,14 +349,19 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v], root, ledger, record) for v in (base_variant, mbb_variant)}
-        if not any(len(arms[v].success) for v in arms):   # nothing finished: an earlier table's rows, or none
+        # an arm with nothing finished (e.g. a baseline shared with a retrained item, the MBB arm not yet):
+        # the item's rows from an earlier table where it has them (an item's two rows come from one
+        # source, so its effect is one run's), else what there is; nothing finished at all: no rows
+        if not all(len(arms[v].success) for v in arms):
             old = [earlier.get((item.name, v)) for v in (base_variant, mbb_variant)]
             if all(old) and "effect" in old[1]:
                 compare = compared_with(study, item)
                 rows += [{**r, "group": item.group, "kind": item.kind, "label": item.label, "archived": 0, "source": "table",
                           "compare": compare.name if compare else ""} for r in old]
                 effects[item.name] = (old[1]["effect"], old[1]["effect_lo"], old[1]["effect_hi"])
-            continue
+                continue
+            if not any(len(arms[v].success) for v in arms):
+                continue
         s_base, s_mbb = arms[base_variant].success, arms[mbb_variant].success
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
         lo, hi = effect_ci(s_mbb, s_base, rng)
