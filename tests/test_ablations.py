@@ -57,6 +57,9 @@ def test_the_shipped_study_reads_and_shares_cells(tmp_path):
     # the baseline of "- the reference's V^M" is the full item's baseline: one cell, trained once
     assert table["C-vm"]["baseline"][0].run_dir() == table["Cfull"]["baseline"][0].run_dir()
     assert table["C-vm"]["vi-fixed"][0].run_dir() != table["Cfull"]["vi-fixed"][0].run_dir()
+    # clamping V^M changes the MBB arm only: Qv1-steps-clip trains its MPC-fixed arm, not its baseline
+    assert table["Qv1-steps-clip"]["baseline"][0].run_dir() == table["Qv1-steps"]["baseline"][0].run_dir()
+    assert table["Qv1-steps-clip"]["mpc-fixed"][0].run_dir() != table["Qv1-steps"]["mpc-fixed"][0].run_dir()
     assert table["T1"]["baseline"][0].timesteps == 102400 and table["C1"]["baseline"][0].timesteps == 300000
     # the A2C items differ only in hyper-parameter overrides (gamma): each has its own folder
     a2c, a2c_08 = table["T-a2c"]["vi-fixed"][0], table["T-a2c-0.8"]["vi-fixed"][0]

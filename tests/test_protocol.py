@@ -287,3 +287,43 @@ def test_vm_source_picks_the_reference_v_m_where_one_was_recovered():
     assert vm("quadrotor", "mpc-fixed") == "vm_mpc_quadrotor.pt"     # none recovered for the quadrotor
     model, _, _ = _model("vi-fixed", "paper")
     assert model.value_model.metadata["discount_override"] and model.value_model.metadata["source"] == "reference"
+
+
+def test_vm_clip_clamps_v_m_to_the_returns_the_task_allows():
+    from mbb_suite import value
+
+    quad = task_lib.load("quadrotor")
+    assert value.return_range(quad) == (-800.0, 1000.0)          # tilt -800, goal +1000 (timeout 0)
+    assert value.return_range("car") == (-400.0, 1000.0)
+    with pytest.raises(UserError, match="vm_clip"):
+        RunConfig(task="car", protocol_options={"vm_clip": "labels"})
+    plain, _, _ = _model("mpc-fixed", task="quadrotor")
+    clipped, _, _ = _model("mpc-fixed", options={"vm_clip": "returns"}, task="quadrotor")
+    assert isinstance(clipped.value_model, value.ClippedValue) and clipped.value_model.metadata["clip"] == [-800, 1000]
+    # the same network inside: the policy's input standardisation still finds it
+    assert clipped.value_model.model is not plain.value_model.model
+    assert torch.equal(clipped.value_model.model.obs_mean, plain.value_model.model.obs_mean)
+    # near the goal this network predicts more than any return (the reason for the option)
+    rng = np.random.default_rng(0)
+    obs = np.array([clipped.env.observation_space.sample() for _ in range(256)], dtype=np.float32)
+    obs[:, :2] = rng.uniform([2.0, 7.0], [5.0, 9.5], size=(256, 2))
+    x = torch.as_tensor(obs)
+    raw, cut = plain.policy.predict_values(x), clipped.policy.predict_values(x)
+    assert raw.max() > 1000 and cut.max() <= 1000 and cut.min() >= -800
+    inside = (raw >= -800) & (raw <= 1000)
+    assert inside.any() and torch.equal(raw[inside], cut[inside])   # unchanged where it is a return
+    assert torch.equal(cut, raw.clamp(-800, 1000))
+
+
+def test_vm_clip_splits_only_mbb_cells_and_leaves_earlier_identities():
+    from mbb_suite.experiments import cell
+
+    assert RunConfig(task="quadrotor", protocol_options={"vm_clip": "returns"}).cell == "ppo-baseline-lam1"
+    assert RunConfig(task="quadrotor", variant="mpc-fixed", protocol_options={"vm_clip": "returns"}).cell.startswith(
+        "ppo-mpc-fixed-lam1-fair-o")
+    resolved = protocol.resolve("fair", {}, task_lib.load("car"))
+    before = {k: v for k, v in resolved.items() if k != "vm_clip"}   # a run recorded before the option existed
+    args = ("h", "v", 1000, {"gamma": 0.998})
+    assert cell._identity_digest(*args, resolved, "ppo", "vi-fixed") == cell._identity_digest(*args, before, "ppo", "vi-fixed")
+    assert cell._identity_digest(*args, {**resolved, "vm_clip": "returns"}, "ppo", "vi-fixed") != \
+        cell._identity_digest(*args, resolved, "ppo", "vi-fixed")

@@ -215,9 +215,9 @@ def check_resume(run_dir: Path, task: task_lib.Task, vm_path: "str | None") -> N
 
 def _identity_digest(task_hash: str, vm_sha256: "str | None", total: int, hyper: dict, resolved: dict,
                      algo: str, variant: str) -> str:
-    relevant = protocol_lib.relevant_options(algo, variant)   # as the cell's folder name: shared cells alike
     fields = {"task_hash": task_hash, "vm_sha256": vm_sha256 or "", "total_timesteps": int(total),
-              "hyperparameters": hyper, "protocol": {k: v for k, v in resolved.items() if k in relevant}}
+              "hyperparameters": hyper,   # the options as the cell's folder name counts them: shared cells alike
+              "protocol": protocol_lib.identity_options(resolved, algo, variant)}
     text = json.dumps(json.loads(json.dumps(fields, default=str)), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -308,6 +308,8 @@ def build_model(cfg: RunConfig, task: task_lib.Task, env: gym.Env):
     vm_path = cell_vm_path(cfg, task, hyper["gamma"])
     if vm_path is not None:
         vm = _load_vm(cfg, task, vm_path, hyper["gamma"])
+        if options["vm_clip"] == "returns":
+            vm = value.ClippedValue(vm, *value.return_range(task))
     extractor, extractor_kwargs = _features(options, task, vm, cfg.algo)
     policy_kwargs.update(features_extractor_class=extractor, features_extractor_kwargs=extractor_kwargs)
     common = dict(seed=cfg.seed, device="cpu", verbose=0)

@@ -31,6 +31,9 @@ option              ``fair`` (default)         ``paper`` (the reference code)
 ``td3_lr``          1e-3 (Table II)            3e-4 (the code)
 ``td3_timeout``     ``terminal`` (D5)          ``truncation``: the step limit bootstraps r + gamma V(s'), the
                                                timeout reward still paid
+``vm_clip``         ``none``                   ``none``; ``returns`` (an ablation, in no protocol): V^M clamped
+                                               to the range of returns the task allows (its event rewards and
+                                               0, :func:`mbb_suite.value.return_range`) wherever it is read
 ==================  =========================  ==============================================================
 
 ``resolve(protocol, options, task)`` returns the full option dict for a task (``auto`` and
@@ -46,12 +49,15 @@ import math
 from mbb_suite._io import UserError
 
 FAIR = {"normalisation": "task", "kl_stop": "none", "forced_reset": False, "vf_coef": 0.5, "vm_source": "suite",
-        "policy_loss": "clip", "td3_lr": 1e-3, "td3_timeout": "terminal"}
+        "policy_loss": "clip", "td3_lr": 1e-3, "td3_timeout": "terminal", "vm_clip": "none"}
 PAPER = {"normalisation": "per-arm", "kl_stop": "auto", "forced_reset": True, "vf_coef": 1.0,
-         "vm_source": "reference", "policy_loss": "clip", "td3_lr": 3e-4, "td3_timeout": "truncation"}
+         "vm_source": "reference", "policy_loss": "clip", "td3_lr": 3e-4, "td3_timeout": "truncation", "vm_clip": "none"}
 PROTOCOLS = {"fair": FAIR, "paper": PAPER}
 CHOICES = {"normalisation": ("task", "per-arm"), "vm_source": ("suite", "reference", "reference-grid"),
-           "policy_loss": ("clip", "pg"), "td3_timeout": ("terminal", "truncation")}
+           "policy_loss": ("clip", "pg"), "td3_timeout": ("terminal", "truncation"), "vm_clip": ("none", "returns")}
+# Options added after cells were archived, with the value every earlier run had: at that value they are
+# left out of a cell's identity (mbb_suite.experiments.cell), so the earlier cells keep theirs.
+LATER = {"vm_clip": "none"}
 KL_STOP = {"car": 0.5, "quadrotor": 0.015, "trap_goal": 0.05}   # the reference's thresholds per task family
 # The recovered reference V^M artifacts (in baselines/), by task family and V^M source. The car's MPC
 # network was recovered without its input standardisation, the quadrotor's V^M not at all: those arms
@@ -115,24 +121,24 @@ def resolve(protocol: str, options: dict, task) -> dict:
 # The options that can change an arm's training (the others are dropped from its cell's identity, so
 # e.g. the baseline of ``vm_source = "reference"`` is the baseline of the protocol itself). TD3 keeps
 # the task's fixed input scaling under every protocol (the reference TD3 had no normaliser).
-RELEVANT = {"ppo": {"normalisation", "kl_stop", "forced_reset", "vf_coef", "vm_source", "policy_loss"},
-            "td3": {"td3_lr", "td3_timeout", "vm_source"}}
+RELEVANT = {"ppo": {"normalisation", "kl_stop", "forced_reset", "vf_coef", "vm_source", "policy_loss", "vm_clip"},
+            "td3": {"td3_lr", "td3_timeout", "vm_source", "vm_clip"}}
 
 
 def effective(protocol: str, options: dict, algo: str = "ppo", variant: str = "baseline") -> dict:
     """The options that change this arm's training: those relevant to ``algo``/``variant`` (``vm_source``
-    only for MBB arms, ``vf_coef`` not for a frozen V^M) whose value differs from the protocol's own."""
+    and ``vm_clip`` only for MBB arms, ``vf_coef`` not for a frozen V^M) whose value differs from the protocol's own."""
     check(protocol, options)
     relevant = relevant_options(algo, variant)
     return {k: v for k, v in options.items() if k in relevant and v != PROTOCOLS[protocol][k]}
 
 
 def relevant_options(algo: str, variant: str) -> set:
-    """The options that can change the training of an ``algo``/``variant`` arm (``vm_source`` only for
-    MBB arms, ``vf_coef`` not for a frozen V^M)."""
+    """The options that can change the training of an ``algo``/``variant`` arm (``vm_source`` and
+    ``vm_clip`` only for MBB arms, ``vf_coef`` not for a frozen V^M)."""
     relevant = set(RELEVANT[algo])
     if variant == "baseline":
-        relevant.discard("vm_source")
+        relevant -= {"vm_source", "vm_clip"}
     if variant.endswith("-fixed"):
         relevant.discard("vf_coef")   # the value loss of a frozen V^M moves nothing
     return relevant
@@ -152,3 +158,11 @@ def suffix(protocol: str, options: dict, algo: str = "ppo", variant: str = "base
         return "" if protocol == "fair" else f"-{protocol}"
     digest = hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:6]
     return f"-{protocol}-o{digest}"
+
+
+def identity_options(resolved: dict, algo: str, variant: str) -> dict:
+    """The resolved options a cell's identity counts: those that can change the arm
+    (:func:`relevant_options`), less an option of :data:`LATER` at the value earlier runs had (their
+    ``config.json`` does not record it)."""
+    relevant = relevant_options(algo, variant)
+    return {k: v for k, v in resolved.items() if k in relevant and not (k in LATER and v == LATER[k])}

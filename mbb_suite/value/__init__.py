@@ -47,7 +47,7 @@ from mbb_suite._io import atomic_path
 from mbb_suite.envs.observations import render_observations  # noqa: F401  (was defined here)
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 
-__all__ = ["ValueFunction", "GridValue", "MLPValue", "fit_mlp", "load", "default_artifact", "read_metadata", "save_mlp",
+__all__ = ["ValueFunction", "GridValue", "MLPValue", "ClippedValue", "return_range", "fit_mlp", "load", "default_artifact", "read_metadata", "save_mlp",
            "check_metadata", "mlp_sha256",
            "sample_free_states", "render_observations", "successor_ranking"]
 
@@ -98,6 +98,36 @@ class _MLPArtifact(ValueFunction):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model(obs)
+
+
+class ClippedValue(ValueFunction):
+    """A V^M clamped to ``[low, high]`` (the ``vm_clip = "returns"`` protocol option: to
+    :func:`return_range`). A network V^M can predict values no return reaches (the quadrotor's MPC
+    network: up to ~1,390 against labels <= 1,000 on its top-box route); clamped, it has no such
+    maximum for a policy to climb to. ``model`` is the wrapped network (for the policy's input
+    standardisation); a fine-tuned (``update``) V^M trains through the clamp."""
+
+    def __init__(self, inner: ValueFunction, low: float, high: float):
+        if not low < high:
+            raise ValueError(f"ClippedValue: low {low!r} must be below high {high!r}")
+        super().__init__()
+        self.inner, self.low, self.high = inner, float(low), float(high)
+        self.metadata = dict(inner.metadata, clip=[self.low, self.high])
+
+    @property
+    def model(self):
+        return self.inner.model   # AttributeError for a grid: it has no network
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.inner(obs).clamp(self.low, self.high)
+
+
+def return_range(task) -> tuple[float, float]:
+    """``(low, high)``: every discounted return an episode of ``task`` can have. A task pays its rewards
+    once, at the event that ends the episode (0 on every other step), so a return is r gamma^k for one
+    event reward r, between ``min(0, r)`` and ``max(0, r)``."""
+    rewards = task_lib.load(task).rewards.values()
+    return min(0.0, *rewards), max(0.0, *rewards)
 
 
 def check_metadata(metadata: dict, source: str, task=None, gamma: float | None = None,
