@@ -185,3 +185,20 @@ def test_a_finished_cell_whose_task_changed_is_kept_with_a_note(tmp_path, capsys
     out = capsys.readouterr().out
     assert "finished earlier, skipped (note: trained with task_hash" in out and "delete" in out
     assert (run_dir / "DONE").exists()
+
+
+def test_evaluations_and_recordings_change_no_training_step(tmp_path):
+    """A figure's cell (evaluated, recorded, with its ghost V^pi) trains as the ablation study's cell of
+    the same settings (none of them), so either may stand in for the other."""
+    import torch
+    from stable_baselines3 import PPO
+
+    plain = runner.train(_cfg(tmp_path / "a", variant="vi-fixed", protocol="paper", eval_every=10**6,
+                              ghost_critic=False, checkpoint_every=10**6))
+    watched = runner.train(_cfg(tmp_path / "b", variant="vi-fixed", protocol="paper", eval_every=256,
+                                eval_episodes=2, ghost_critic=True, replay_every=2))
+    assert _rows(watched)[0]["eval_return"] != "" and _rows(plain)[0]["eval_return"] == ""
+    assert [r["mean_return"] for r in _rows(plain)] == [r["mean_return"] for r in _rows(watched)]
+    a, b = (PPO.load(d / "model.zip", device="cpu").policy.state_dict() for d in (plain, watched))
+    for name, tensor in a.items():
+        assert torch.equal(tensor, b[name]), name

@@ -352,7 +352,8 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         # an arm with nothing finished (e.g. a baseline shared with a retrained item, the MBB arm not yet):
         # the item's rows from an earlier table where it has them (an item's two rows come from one
         # source, so its effect is one run's), else what there is; nothing finished at all: no rows
-        if not all(len(arms[v].success) for v in arms):
+        empty = [v for v in arms if not len(arms[v].success)]
+        if empty:
             old = [earlier.get((item.name, v)) for v in (base_variant, mbb_variant)]
             if all(old) and "effect" in old[1]:
                 compare = compared_with(study, item)
@@ -360,7 +361,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
                           "compare": compare.name if compare else ""} for r in old]
                 effects[item.name] = (old[1]["effect"], old[1]["effect_lo"], old[1]["effect_hi"])
                 continue
-            if not any(len(arms[v].success) for v in arms):
+            if len(empty) == len(arms):
                 continue
         s_base, s_mbb = arms[base_variant].success, arms[mbb_variant].success
         effect = iqm(s_mbb) - iqm(s_base) if len(s_mbb) and len(s_base) else math.nan
