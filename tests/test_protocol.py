@@ -327,3 +327,15 @@ def test_vm_clip_splits_only_mbb_cells_and_leaves_earlier_identities():
     assert cell._identity_digest(*args, resolved, "ppo", "vi-fixed") == cell._identity_digest(*args, before, "ppo", "vi-fixed")
     assert cell._identity_digest(*args, {**resolved, "vm_clip": "returns"}, "ppo", "vi-fixed") != \
         cell._identity_digest(*args, resolved, "ppo", "vi-fixed")
+
+
+def test_vm_clip_clamps_td3s_v_m_target():
+    from mbb_suite import value
+
+    fast = {"learning_starts": 10_000, "buffer_size": 1000}
+    model, _, _ = _model("vi-fixed", options={"vm_clip": "returns"}, task="quadrotor", algo="td3", overrides=fast)
+    assert isinstance(model.value_model, value.ClippedValue)
+    obs = torch.as_tensor(np.array([model.observation_space.sample() for _ in range(64)], dtype=np.float32))
+    actions = torch.zeros((64, 2))
+    (target, *_) = model.policy.critic_target(obs, actions)
+    assert torch.equal(target, model.value_model.inner(obs).clamp(-800, 1000))
