@@ -349,6 +349,8 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         rng = np.random.default_rng([0, zlib.crc32(item.name.encode())])
         base_variant, mbb_variant = study.groups[item.group].variants
         arms = {v: final_values(table[item.name][v], root, ledger, record) for v in (base_variant, mbb_variant)}
+        compare = compared_with(study, item)
+        compare_name = compare.name if compare else ""
         # an arm with nothing finished (e.g. a baseline shared with a retrained item, the MBB arm not yet):
         # the item's rows from an earlier table where it has them (an item's two rows come from one
         # source, so its effect is one run's), else what there is; nothing finished at all: no rows
@@ -356,9 +358,8 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
         if empty:
             old = [earlier.get((item.name, v)) for v in (base_variant, mbb_variant)]
             if all(old) and "effect" in old[1]:
-                compare = compared_with(study, item)
                 rows += [{**r, "group": item.group, "kind": item.kind, "label": item.label, "archived": 0, "source": "table",
-                          "compare": compare.name if compare else ""} for r in old]
+                          "compare": compare_name} for r in old]
                 effects[item.name] = (old[1]["effect"], old[1]["effect_lo"], old[1]["effect_hi"])
                 continue
             if len(empty) == len(arms):
@@ -371,7 +372,7 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
             arm = arms[variant]
             success, returns = arm.success, arm.returns
             row = {"group": item.group, "item": item.name, "kind": item.kind, "label": item.label,
-                   "compare": (compared_with(study, item).name if compared_with(study, item) else ""),
+                   "compare": compare_name,
                    "arm": variant, "seeds": len(success), "of": arm.asked, "archived": arm.archived, "source": "cells",
                    "success_per_seed": " ".join(f"{v:.2f}" for v in success),
                    "trap_per_seed": " ".join(f"{v:.2f}" for v in arm.trap),
