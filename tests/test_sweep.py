@@ -110,3 +110,18 @@ def test_sweep_progress_is_one_line_per_cell(tmp_path, capsys):
     out = capsys.readouterr().out
     assert [r["status"] for r in results] == ["done"]
     assert "[1/1] done" in out and "car ppo-baseline-lam1 seed0: 256/256 steps (100%)" in out
+
+
+def test_a_sweep_selects_a_protocol_and_flips_one_option(tmp_path):
+    from mbb_suite._io import UserError
+
+    def cells(top):   # top-level fields go before the [overrides.ppo] table
+        text = SWEEP.replace("[overrides.ppo]", top + "\n[overrides.ppo]")
+        return load_sweep(_write(tmp_path, text)).cells(out=str(tmp_path))
+
+    flipped = cells('protocol = "paper"\nprotocol_options = { kl_stop = "none" }')
+    assert all(c.protocol == "paper" and c.protocol_options == {"kl_stop": "none"} for c in flipped)
+    assert all(c.cell.startswith(("ppo-baseline-lam1-paper-o", "ppo-vi-fixed-lam1-paper-o")) for c in flipped)
+    assert {c.cell for c in cells('protocol = "paper"')} == {"ppo-baseline-lam1-paper", "ppo-vi-fixed-lam1-paper"}
+    with pytest.raises((UserError, TaskError), match="kl_stp"):
+        cells("protocol_options = { kl_stp = 1 }")
