@@ -88,6 +88,28 @@ def _cmd_scene(args) -> int:
     return 0
 
 
+def _cmd_view(args) -> int:
+    """dm_control's interactive viewer on the task's suite env (``mbb_suite.suite``); needs a display."""
+    import os
+
+    name = getattr(args.task, "name", args.task)
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ValueError(f"mbb-suite view needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set: record "
+                         f"episodes instead (mbb-suite replay --task {name} --out {name}.rrd) and open the .rrd in "
+                         f"Rerun, also in a browser without a GPU (docs/tasks.md, 'Viewing without a display')")
+    os.environ["MUJOCO_GL"] = "glfw"          # dm_control's viewer draws with GLFW (set before dm_control loads)
+    import numpy as np
+    from dm_control import viewer
+
+    from mbb_suite import suite
+
+    rng = np.random.default_rng(args.seed)
+    policy = (lambda timestep: rng.uniform(-1.0, 1.0, 2)) if args.policy == "random" else None   # None: action 0
+    viewer.launch(lambda: suite.load(args.task, task_kwargs={"random": args.seed}), policy=policy,
+                  title=f"mbb-suite {name}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     """The main job at a small budget: PPO baseline vs VI-fixed on Car-v1, trained side by side, with
     their learning curve and final success, Rerun recordings of training and of the trained MBB
@@ -204,6 +226,12 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     p.add_argument("--task", default="car")
     p.add_argument("--out")
     p.set_defaults(func=_cmd_scene)
+
+    p = sub.add_parser("view", help="open dm_control's viewer on a task's suite env (needs a display)")
+    p.add_argument("--task", default="car", help="task name or path to a .toml")
+    p.add_argument("--policy", default="zero", choices=["zero", "random"], help="actions: 0 (mid-range) or uniform")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start states and the random policy")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("demo", help="train PPO baseline vs VI-fixed on Car-v1 (60K steps each), plot, record")
     p.add_argument("--out", default="runs/demo")

@@ -11,12 +11,17 @@ Events (``info["event"]``) and how a step's events become one, per the task file
   the last assignment wins: collision, then goal or else trap, then tilt, then the step limit.
 
 Every event ends the episode with ``terminated=True`` and pays ``[rewards]`` of that event.
+
+Copy and pickle: ``copy.deepcopy(env)`` and ``pickle.dumps(env)`` work at any point of an episode, also
+through ``gym.make``'s wrappers, and the copy continues the original's trajectory bitwise under the same
+actions (:meth:`MBBEnv.__getstate__`).
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import types
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -278,6 +283,37 @@ class MBBEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    # --- copy and pickle -----------------------------------------------------------------------------
+    _EPISODE_STATE = ("_np_random", "_np_random_seed", "_steps", "_started", "spec")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a copy or pickle carries: the constructor's arguments (the task, render mode and size),
+        the episode state -- the MuJoCo integration state (``mj_getState(mjSTATE_INTEGRATION)``: time,
+        qpos, qvel, act, warm-start, controls, applied forces, ...), the RNG (``np_random`` and its
+        seed), the step count, whether an episode runs, ``spec`` -- and any attribute set on the env
+        from outside. The MuJoCo model, data, their views, the closures and the renderer are rebuilt
+        from the task by :meth:`__setstate__` (an edit made to ``env.model`` by hand is not carried)."""
+        state = {k: v for k, v in self.__dict__.items()
+                 if k not in ("model", "data", "_renderer") and not isinstance(v, (types.FunctionType, types.MethodType))}
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mj_state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, mj_state, spec)
+        state["_mj_state"] = mj_state
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Rebuild the env from its task (``__init__``), then restore :meth:`__getstate__`'s episode state
+        and recompute the position and velocity stages (``mj_forward``) that the next ``step`` starts from."""
+        state = dict(state)
+        mj_state = state.pop("_mj_state")
+        type(self).__init__(self, state["task"], state["render_mode"], state["_width"], state["_height"])
+        fresh = set(self.__dict__)
+        for key, value in state.items():
+            if key in self._EPISODE_STATE or key not in fresh:
+                setattr(self, key, value)
+        mujoco.mj_setState(self.model, self.data, mj_state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
 
     # --- pieces -----------------------------------------------------------------------------------
     def _event_exclusive(self, u: float, v: float, angle: float, collided: bool) -> str:
