@@ -190,7 +190,7 @@ class BatchedPPO:
             self._initialise(k, seed)
         if initial_log_std is not None:
             with torch.no_grad():
-                log_std = torch.as_tensor(np.broadcast_to(np.asarray(initial_log_std, dtype=np.float32), (self.act_dim,)))
+                log_std = torch.as_tensor(np.broadcast_to(np.asarray(initial_log_std, dtype=np.float32), (self.act_dim,)).copy())
                 for k in range(self.n):
                     self.params.load_row(k, {**self.params.row(k), "log_std": log_std})
 
@@ -324,7 +324,7 @@ class BatchedPPO:
         """``(advantages, returns, mc_returns, raw_advantages)``, ``(N, T)``: ``MBBRolloutBuffer``'s
         arithmetic (SB3's GAE, float32, vectorised over the learners; the batch standardisation per learner)."""
         values, rewards, starts = r.values.T.copy(), r.rewards.T.copy(), r.episode_starts.T.copy()
-        last_values, dones = r.last_values.copy(), r.last_dones
+        last_values, dones = r.last_values.reshape(self.n).copy(), r.last_dones.reshape(self.n)
         steps = values.shape[0]
         advantages = np.zeros_like(values)
         last_gae_lam = 0

@@ -172,7 +172,11 @@ def mlp(x: torch.Tensor, tensors: dict[str, torch.Tensor], layers: Sequence[str]
     ``last_activation``)."""
     for i, name in enumerate(layers):
         w, b = tensors[f"{name}.weight"], tensors[f"{name}.bias"]
-        x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+        if w.shape[1] == 1:   # a one-wide output is padded to two: MKL's single-column path for one learner
+            w, b = torch.cat([w, torch.zeros_like(w)], 1), torch.cat([b, torch.zeros_like(b)], 1)   # differs
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))[..., :1]                     # from N > 1's
+        else:
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
         if i < len(layers) - 1 or last_activation:
             x = activation(x)
     return x
