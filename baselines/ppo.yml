@@ -1,4 +1,4 @@
-# PPO hyper-parameters (paper Table II, DECISIONS D8), rl-zoo format keyed by env id:
+# PPO hyper-parameters (paper Table II, docs/design.md D8), rl-zoo format keyed by env id:
 #   python -m rl_zoo3.train --algo ppo --env MBB/Car-v0 --gym-packages mbb_suite --conf-file baselines/ppo.yml
 # trains the plain baseline with these values. `mbb-suite train` reads the same file and adds what
 # rl-zoo does not know: the MBB variant and V^M artifact (command line), per-tensor gradient clipping

@@ -1,4 +1,4 @@
-# TD3 hyper-parameters (paper Table II, DECISIONS D8), rl-zoo format keyed by env id. MBB-TD3 is
+# TD3 hyper-parameters (paper Table II, docs/design.md D8), rl-zoo format keyed by env id. MBB-TD3 is
 # selected by `mbb-suite train --algo td3 --variant vi-fixed` (the V^M target lives outside this file).
 MBB/Car-v1: &car
   n_timesteps: !!float 3e5

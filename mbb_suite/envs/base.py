@@ -104,7 +104,7 @@ def _rearm_reset_checker(env: "MBBEnv") -> None:
 
 
 class MBBEnv(gym.Env):
-    """Base class: one task file, one composed MuJoCo scene, sparse event rewards (DECISIONS D1-D5),
+    """Base class: one task file, one composed MuJoCo scene, sparse event rewards (docs/design.md D1-D5),
     the task's collision rule and event resolution (module docstring).
 
     Subclasses define how the low-dimensional state is read from (``_read_state``, plain floats) and

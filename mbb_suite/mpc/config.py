@@ -1,6 +1,6 @@
 """The ``[mpc]`` table of a task file, validated into :class:`MPCConfig`.
 
-Every number of appendix problem (15) lives in the task file (DECISIONS preamble); this module only
+Every number of appendix problem (15) lives in the task file (docs/design.md, introduction); this module only
 reads and checks them. Layout::
 
     [mpc]

@@ -1,4 +1,4 @@
-"""The MPC value dataset (paper_spec §5.2): solve problem (15) from sampled starts, label every state
+"""The MPC value dataset (docs/methods.md, "MPC expert"): solve problem (15) from sampled starts, label every state
 with its discounted sparse return, render the rays there, save one ``.npz``.
 
 ``mbb-suite mpc --task car --n 400 --seed 0 --gamma 0.998 --workers 2`` writes ``<data>/mpc_car.npz``,
@@ -39,7 +39,7 @@ solver settings, counts, version, source ``"mpc"``).
 
 By default (``feasible_only=True``) only successful solves contribute rows; ``--no-feasible-only``
 labels and includes the failed solves' trajectories too (the paper kept feasible and/or infeasible
-ones, paper_spec §5.2). Either way every start's status is in the file.
+ones, docs/methods.md). Either way every start's status is in the file.
 
 Where the steps live: 1-2 in :mod:`mbb_suite.mpc.starts`, 3 in :mod:`mbb_suite.mpc.labels`; this module
 runs the pipeline (chunks, pool, resume, assembly), writes the file and holds the CLI.

@@ -1,4 +1,4 @@
-"""The labels of the MPC value dataset (paper_spec §5.2): the D5 event of a state
+"""The labels of the MPC value dataset (docs/methods.md, "MPC expert"): the D5 event of a state
 (:func:`state_events`) and the discounted sparse return along one planned trajectory, truncated after
 its first terminal state (:func:`label_trajectory`)."""
 
@@ -44,7 +44,7 @@ def state_events(task: "str | task_lib.Task", states: np.ndarray, goal_tol: floa
 
 def label_trajectory(task: "str | task_lib.Task", states: np.ndarray, gamma: float,
                      goal_tol: float = GOAL_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
-    """Discounted sparse return of each state of one trajectory ``(T, state_dim)`` (paper_spec §5.2).
+    """Discounted sparse return of each state of one trajectory ``(T, state_dim)`` (docs/methods.md).
 
     ``r_j`` is the task's reward of the D5 event of ``s_j`` (:func:`state_events`; 0 for ``none``);
     going backwards, ``V_j = r_j`` if ``j`` is the last row or ``s_j`` is terminal, else

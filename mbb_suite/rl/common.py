@@ -13,7 +13,7 @@ from mbb_suite import task as task_lib
 class PerTensorClippedAdam(torch.optim.Adam):
     """Adam that clips each parameter tensor's gradient to ``max_grad_norm`` before stepping.
 
-    The paper's "gradient clipping 0.5" is per tensor in the reference code (paper_spec §7.4). It
+    The paper's "gradient clipping 0.5" is per tensor in the reference code (docs/fidelity.md, "PPO" row). It
     matters here: with SB3's global clipping the value loss (rewards of +-1000) dominates the norm and
     shrinks the policy gradient of the plain baseline, but not of MBB-fixed, whose V^M gets no gradient.
     Use it with ``max_grad_norm=inf`` on the algorithm so SB3's global clip is a no-op.
@@ -37,7 +37,8 @@ def observation_scaling(task: task_lib.Task) -> tuple[np.ndarray, np.ndarray]:
 
     Positions by the arena centre and half-extent, angles by pi, velocities by 5, ranges by half the
     arena diagonal. Every method gets the same fixed scaling, so no arm gets a better-normalised
-    policy input than another (the reference code gave MBB and the baseline different ones, §11.7).
+    policy input than another (the reference code gave MBB and the baseline different ones: the
+    "observation normalisation" row of docs/fidelity.md).
     """
     spec = task.robot
     offset, scale = np.zeros(task.obs_dim), np.ones(task.obs_dim)

@@ -1,4 +1,4 @@
-"""Per-sample policy gradients of PPO's surrogate, with ``torch.func`` (paper_spec §9).
+"""Per-sample policy gradients of PPO's surrogate, with ``torch.func`` (docs/methods.md).
 
 With the sampling policy equal to the current one (ratio 1, no clipping active) the gradient of PPO's
 clipped surrogate ``-mean(min(r A, clip(r) A))`` is ``-mean(A grad log pi(a|s))``. The per-sample

@@ -1,4 +1,4 @@
-"""Training protocols: the reference code's training machinery as options (DECISIONS D9).
+"""Training protocols: the reference code's training machinery as options (docs/design.md D9).
 
 The paper's runs differed from a textbook PPO/TD3 comparison in settings the paper does not describe,
 some of which treat the arms differently. Each is an option here, recorded (resolved) in every run's

@@ -4,7 +4,7 @@ SB3's TD3 regresses both critics to ``r + gamma (1 - d) min_i Q'_i(s', mu'(s') +
 swaps the target critics for V^M: :class:`ModelValueTarget` returns ``V^M(s')`` for every target
 critic and any action, so the same code computes
 
-    y = r + gamma (1 - d) V^M(s')        for both critics (D8, paper_spec §8)
+    y = r + gamma (1 - d) V^M(s')        for both critics (docs/design.md D8)
 
 and the target critics are never used. SB3 still runs its Polyak update over the target-critic
 parameters; they live in a ``shadow`` copy that nothing reads, so V^M itself is never touched.

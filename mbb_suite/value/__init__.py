@@ -1,4 +1,4 @@
-"""V^M, the model-based value function, behind one interface (DECISIONS D6-D7).
+"""V^M, the model-based value function, behind one interface (docs/design.md D6-D7).
 
 ``load(path, task=None, gamma=None)`` returns a :class:`ValueFunction`: a torch module mapping a batch
 of *full* observations ``(N, obs_dim)`` to ``(N, 1)`` values in env reward units, also callable on

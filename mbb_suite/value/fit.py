@@ -2,7 +2,7 @@
 
 VI source: ``n`` states drawn uniformly from the VI grid box, rejecting those whose robot overlaps an
 obstacle or a wall; each is labelled with the VI value (grid interpolation) and its 8 rays are cast
-in the MuJoCo scene with the robot teleported there (paper_spec §6). MPC source: the ``.npz`` that
+in the MuJoCo scene with the robot teleported there (docs/methods.md, "V^M"). MPC source: the ``.npz`` that
 ``mbb-suite mpc`` writes (observations with rendered rays and discounted-return labels).
 
 Default paths (``<data>`` is ``$MBB_DATA`` if set, else ``./data``, :func:`mbb_suite.paths.user_data_dir`):

@@ -15,7 +15,7 @@ from mbb_suite._io import interactive
 class MLPValue(nn.Module):
     """V^M(obs) = MLP((clip((obs - mean) / std, -5, 5))), 64-64 tanh, linear output in reward units.
 
-    The standardisation constants are buffers fitted on the training data (paper_spec §6), so the
+    The standardisation constants are buffers fitted on the training data (docs/methods.md, "V^M"), so the
     module takes raw observations, as the env produces them.
     """
 

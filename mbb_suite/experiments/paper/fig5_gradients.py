@@ -89,7 +89,7 @@ def advantages_on(samples: dict, values, gamma: float, lam: float) -> np.ndarray
 
 def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, windows: int = 100,
                   max_window_minibatches: int = 512) -> list[dict]:
-    """cos(EST(N), GT) for N = 2^7, 2^8, ... up to all samples (paper_spec §9.2): GT is the mean of all
+    """cos(EST(N), GT) for N = 2^7, 2^8, ... up to all samples (docs/results.md, "Fig. 5"): GT is the mean of all
     minibatch gradients of an advantage type, EST(N) the mean over N contiguous samples, averaged over
     ``windows`` random windows while a window spans at most ``max_window_minibatches`` minibatches."""
     rng = np.random.default_rng(seed)
