@@ -53,13 +53,16 @@ noise exactly as ``env.reset(seed=seed)`` seeds the Gymnasium env's ``np_random`
 
 :data:`TASKS` are the paper's tasks (v1), :data:`ALL_TASKS` every task file shipped (v0 too), as
 dm_control's ``suite.BENCHMARKING`` / ``suite.ALL_TASKS`` but of task names (one domain per task).
-Not supported: ``legacy_step=False``, ``n_sub_steps`` and ``control_timestep`` (the step is the task's);
-copying or pickling the dm_control ``Physics`` (copy the Gymnasium env instead).
+``copy.deepcopy`` and ``pickle`` of the environment (and ``physics.copy()``) work mid-episode and the copy
+continues the same trajectory (the Gymnasium env's copy guarantee, ``mbb_suite.envs.base``).
+Not supported: ``legacy_step=False``, ``n_sub_steps`` and ``control_timestep`` (the step is the task's).
 """
 
 from __future__ import annotations
 
 import collections
+import copy
+import threading
 
 import numpy as np
 from dm_control import mujoco
@@ -117,8 +120,20 @@ class Physics(mujoco.Physics):
         with self.check_invalid_state():
             self.outcome = self._env.step(action)
 
-    def copy(self, share_model=False):
-        raise NotImplementedError("an mbb_suite Physics is not copied: copy.deepcopy the Gymnasium env instead")
+    def copy(self, share_model=False) -> "Physics":
+        """An independent copy (its own env, model and data; ``share_model`` is ignored)."""
+        return copy.deepcopy(self)
+
+    def __getstate__(self) -> dict:
+        # The env carries the MuJoCo state (MBBEnv.__getstate__); the outcome is the last observation.
+        return {"env": self._env, "outcome": self.outcome, "legacy_step": self.legacy_step}
+
+    def __setstate__(self, state: dict) -> None:
+        self._contexts_lock = threading.Lock()      # as dm_control's Physics.__setstate__
+        self._warnings_cause_exception = True
+        self._reload_from_data(wrapper.MjData(state["env"].data))
+        self._env, self._action, self.outcome = state["env"], None, state["outcome"]
+        self.legacy_step = state["legacy_step"]
 
 
 class Task(base.Task):

@@ -3,6 +3,7 @@ v1 tasks, the same trajectories as the Gymnasium env, dm_env's reward and discou
 its place in the layers."""
 
 import ast
+import copy
 import pickle
 from pathlib import Path
 
@@ -171,15 +172,24 @@ def test_physics_step_without_an_action_is_plain_mujoco():
     t0 = env.physics.time()
     env.physics.step()
     assert env.physics.time() == pytest.approx(t0 + env.physics.timestep())
-    with pytest.raises(NotImplementedError):
-        env.physics.copy()
+    clone = env.physics.copy()
+    assert clone.env is not env.physics.env and clone.data.ptr is clone.env.data
+    assert clone.data.qpos.tobytes() == env.physics.data.qpos.tobytes()
 
 
-def test_the_gymnasium_env_pickles_but_its_physics_is_not_copied():
-    env = suite.load("car", task_kwargs={"random": 0})
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_suite_env_continues_the_same_trajectory(how):
+    env = suite.load("trap_goal", ["sensor.noise_std=0.05"], task_kwargs={"random": 2})
     env.reset()
-    clone = pickle.loads(pickle.dumps(env.physics.env))   # the Gymnasium env of the physics
-    assert clone.get_state().tobytes() == env.physics.env.get_state().tobytes()
+    actions = _actions(3, 300)
+    for a in actions[:20]:
+        env.step(a)
+    clone = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+    assert clone.physics.env.np_random is clone.task.np_random      # still one generator
+    for a in actions[20:]:                                          # across episode ends and resets
+        ts1, ts2 = env.step(a), clone.step(a)
+        assert (ts1.step_type, ts1.reward, ts1.discount) == (ts2.step_type, ts2.reward, ts2.discount)
+        assert all(ts1.observation[k].tobytes() == ts2.observation[k].tobytes() for k in ("state", "rays"))
 
 
 def test_suite_sits_at_the_envs_layer():
