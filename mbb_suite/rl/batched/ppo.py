@@ -391,20 +391,19 @@ class BatchedPPO:
         ``vf_coef`` x the value loss (minus ``ent_coef`` x the entropy), SB3's global clip, the per-tensor
         clip, an Adam step. With ``kl_stop`` a learner whose minibatch KL(old || new) reaches it skips the
         rest of that epoch (its parameters and Adam state untouched), the others go on."""
-        n, steps, bsz = self.n, self.n_steps, self.batch_size
+        n, steps, bsz, dim, act = self.n, self.n_steps, self.batch_size, self.obs_dim, self.act_dim
         obs = torch.from_numpy(r.observations)
-        actions = torch.from_numpy(r.actions)
-        old_log_prob = torch.from_numpy(np.ascontiguousarray(log_probs, dtype=np.float32))
-        adv, ret = torch.from_numpy(advantages), torch.from_numpy(returns)
-        rollout_values = torch.from_numpy(r.values)
+        columns = [obs, torch.from_numpy(r.actions)] + [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).unsqueeze(-1)
+                                                         for x in (log_probs, advantages, returns, r.values)]
         rows = torch.arange(n).unsqueeze(1)
         vm_live = self.vm_trainable   # otherwise the (untrained) V^M values are the rollout's
-        old_mean = old_std = None
         if self.kl_stop is not None:
             with torch.no_grad():
                 tensors = self.params.tensors()
                 old_mean = self._mean(obs, tensors)
-                old_std = torch.ones_like(old_mean) * tensors["log_std"].exp().unsqueeze(1)
+                columns += [old_mean, torch.ones_like(old_mean) * tensors["log_std"].exp().unsqueeze(1)]
+        table = torch.cat(columns, dim=-1)   # one gather per minibatch: obs | actions | logp | adv | ret | V | old mean | old std
+        cut = np.cumsum([0, dim, act, 1, 1, 1, 1, act, act])
         pg_losses, value_losses, kls = ([[] for _ in range(n)] for _ in range(3))
         stopped = np.zeros(n, dtype=np.int64)
         fires_t = torch.from_numpy(fires)
@@ -413,7 +412,9 @@ class BatchedPPO:
             active = np.ones(n, dtype=bool)
             for start in range(0, steps, bsz):
                 idx = order[:, start:start + bsz]
-                ob, ac = obs[rows, idx], actions[rows, idx]
+                batch = table[rows, idx]
+                ob, ac = batch[..., cut[0]:cut[1]], batch[..., cut[1]:cut[2]]
+                old_log_prob, a, ret, rollout_values = (batch[..., cut[i]] for i in range(2, 6))
                 tensors = self.params.tensors()
                 vm_tensors = self.vm.params.tensors() if vm_live else None
                 mean = self._mean(ob, tensors)
@@ -422,15 +423,14 @@ class BatchedPPO:
                 if self.has_critic or vm_live:
                     values = self._values(ob, tensors, vm_tensors)
                 else:
-                    values = rollout_values[rows, idx]
-                a = adv[rows, idx]
+                    values = rollout_values
                 if self.policy_loss == "clip":
-                    ratio = torch.exp(log_prob - old_log_prob[rows, idx])
+                    ratio = torch.exp(log_prob - old_log_prob)
                     policy_loss = -torch.min(a * ratio, a * torch.clamp(ratio, 1 - self.clip_range,
                                                                         1 + self.clip_range)).mean(1)
                 else:   # the reference's A2C: the plain score-function loss, no ratio
                     policy_loss = -(a * log_prob).mean(1)
-                value_loss = ((ret[rows, idx] - values) ** 2).mean(1)
+                value_loss = ((ret - values) ** 2).mean(1)
                 loss = policy_loss + self.vf_coef * value_loss
                 if self.ent_coef:
                     entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(scale)).sum(-1)
@@ -441,7 +441,7 @@ class BatchedPPO:
                     value_losses[k].append(vl[k])
                 if self.kl_stop is not None:
                     with torch.no_grad():
-                        kl = _normal_kl(old_mean[rows, idx], old_std[rows, idx], mean, scale).mean(1).tolist()
+                        kl = _normal_kl(batch[..., cut[6]:cut[7]], batch[..., cut[7]:cut[8]], mean, scale).mean(1).tolist()
                     for k in np.flatnonzero(active):
                         kls[k].append(kl[k])
                         if kl[k] >= self.kl_stop:   # skip this epoch's remaining minibatches

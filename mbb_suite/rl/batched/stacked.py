@@ -39,9 +39,6 @@ class FlatParams:
         self.size = int(sum(self.sizes))
         self.data = torch.zeros(self.n, self.size, requires_grad=True)
         self.data.grad = torch.zeros(self.n, self.size)
-        # per (learner, tensor) contiguous views of the gradient buffer, for SB3's per-tensor norms
-        self._grad_views = [self.data.grad[k, o:o + s] for k in range(self.n)
-                            for o, s in zip(self.offsets, self.sizes)]
         self._sizes_tensor = torch.as_tensor(self.sizes)
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -68,13 +65,14 @@ class FlatParams:
             self.data[k, o:o + s] = value.reshape(-1)
 
     def zero_grad(self) -> None:
-        self.data.grad.zero_()   # kept (not None): autograd adds into it in place, the views stay valid
+        self.data.grad.zero_()   # kept (not None): autograd adds into it in place
 
     def tensor_norms(self) -> torch.Tensor:
-        """``(N, n_tensors)``: the 2-norm of each learner's gradient of each tensor (``torch._foreach_norm``
-        on contiguous views, as ``clip_grad_norm_`` computes it for one tensor)."""
-        norms = torch._foreach_norm(self._grad_views, 2.0)
-        return torch.stack(norms).view(self.n, len(self.sizes))
+        """``(N, n_tensors)``: the 2-norm of each learner's gradient of each tensor (``vector_norm`` along a
+        row's segment: bitwise the norm ``clip_grad_norm_`` takes of that one tensor)."""
+        grad = self.data.grad
+        return torch.stack([torch.linalg.vector_norm(grad[:, o:o + s], 2.0, dim=1)
+                            for o, s in zip(self.offsets, self.sizes)], dim=1)
 
 
 def clip_per_tensor(params: FlatParams, max_norm: float) -> None:
