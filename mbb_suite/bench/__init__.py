@@ -21,6 +21,8 @@ One module per benchmark, registered in this order when the package is imported:
   vi-fixed at lambda 0.95, with the extra seconds broken down by component (``--cell-steps`` steps per
   run, ``--cell-repeats`` interleaved bare/cell pairs, ``--cell-set KEY=VALUE`` changes a cell setting,
   e.g. ``replay_every=50`` for Rerun recordings or ``ghost_critic=false``).
+* :mod:`.engine` ``engine``: per-learner PPO throughput of the seed-batched engine (N = 10) against SB3
+  MBB-PPO on the car, whole iterations, interleaved repetitions (``ppo_throughput_ratio``, target >= 6).
 
 ``vi`` and ``ppo`` time whole solves / PPO iterations (interleaved repeats, best-of) and
 ``cell_overhead`` whole runs (interleaved pairs, median ratio) instead of :func:`measure`'s step loops.
@@ -58,6 +60,7 @@ from .ppo import PPO_TARGET_RATIO, _bench_ppo, _timed_ppo  # isort: skip
 from .cell_overhead import (CELL_FIXED_FIELDS, CELL_PROJECTED_STEPS, CELL_TARGET_RATIO,  # isort: skip
                             CELL_VARIANTS, _bench_cell_overhead, _cell_components, _cell_run,
                             _cell_settings, _cell_timers, _projected_calls, _Timers)
+from .engine import ENGINE_TARGET_RATIO, _bench_engine  # isort: skip
 from .cli import _machine, main, run  # isort: skip
 
 __all__ = ["Options", "Loop", "BENCHMARKS", "benchmark", "measure", "busy_warning", "run", "main"]
