@@ -8,7 +8,6 @@ SB3 bridge (:meth:`BatchedPPO.from_sb3`, :meth:`BatchedPPO.load_sb3`, :meth:`Bat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import gymnasium as gym
@@ -17,13 +16,14 @@ import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 
+from mbb_suite.rl.batched.bridge import SB3Bridge
 from mbb_suite.rl.batched.features import BatchedFeatures
+from mbb_suite.rl.batched.rollout import Rollout, advantages as compute_advantages, normal_kl, normal_log_prob
 from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, clip_global, clip_per_tensor, mlp
 from mbb_suite.rl.batched.value import batched_value
 from mbb_suite.rl.common import PerTensorClippedAdam
 from mbb_suite.rl.ppo import VARIANTS
 
-HALF_LOG_2PI = math.log(math.sqrt(2 * math.pi))   # torch's Normal.log_prob constant
 # SB3 PPO arguments the engine refuses (NotImplementedError) instead of ignoring
 UNSUPPORTED = ("use_sde", "sde_sample_freq", "target_kl", "clip_range_vf", "rollout_buffer_class",
                "rollout_buffer_kwargs", "normalize_advantage", "tensorboard_log", "stats_window_size", "seed",
@@ -33,44 +33,13 @@ POLICY_KWARGS = ("net_arch", "activation_fn", "ortho_init", "log_std_init", "fea
                  "ghost_critic", "value_model")
 
 
-@dataclass
-class Rollout:
-    """One rollout of N learners, learner axis first (float32 unless said): ``observations (N, T, D)`` raw,
-    ``actions (N, T, A)`` as sampled (unclipped), ``log_probs``/``values``/``rewards``/``episode_starts``
-    ``(N, T)`` (rewards with SB3's time-limit bootstrap added), ``last_values (N,)`` the values at the
-    cut, ``last_dones (N,)`` bool, ``episodes[k]`` the episodes learner k finished (``r``, ``l``, ``event``)."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    log_probs: np.ndarray
-    values: np.ndarray
-    rewards: np.ndarray
-    episode_starts: np.ndarray
-    last_values: np.ndarray
-    last_dones: np.ndarray
-    episodes: list = field(default_factory=list)
-
-
-def _normal_log_prob(actions: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """SB3's ``DiagGaussianDistribution.log_prob``: torch's Normal log-density summed over the last axis."""
-    var = scale ** 2
-    return (-((actions - mean) ** 2) / (2 * var) - scale.log() - HALF_LOG_2PI).sum(-1)
-
-
-def _normal_kl(old_mean, old_std, mean, std) -> torch.Tensor:
-    """torch's ``kl_divergence(Normal(old), Normal(new))`` summed over the last axis."""
-    var_ratio = (old_std / std).pow(2)
-    t1 = ((old_mean - mean) / std).pow(2)
-    return (0.5 * (var_ratio + t1 - 1 - var_ratio.log())).sum(-1)
-
-
 def _constant(value, name: str) -> float:
     if callable(value):
         raise NotImplementedError(f"{name}: the batched engine takes a constant, not a schedule ({value!r})")
     return float(value)
 
 
-class BatchedPPO:
+class BatchedPPO(SB3Bridge):
     """N PPO/MBB-PPO learners of one arm, trained in lockstep (``docs``: the package docstring).
 
     ``envs[k]`` is learner k's ``gym.Env`` (as the SB3 path builds it, e.g. monitored), reset with
@@ -307,7 +276,7 @@ class BatchedPPO:
         self.num_timesteps += steps
         # values and log-probabilities with the rollout's (unchanged) parameters, all steps at once
         obs_all = torch.from_numpy(observations)
-        log_probs = _normal_log_prob(torch.from_numpy(actions), means, torch.ones_like(means) * std).numpy()
+        log_probs = normal_log_prob(torch.from_numpy(actions), means, torch.ones_like(means) * std).numpy()
         vm_tensors = self.vm.params.tensors() if self.vm is not None and self.vm.params is not None else None
         values = self._values(obs_all, tensors, vm_tensors).numpy().astype(np.float32)
         last_values = self._values(torch.from_numpy(self._last_obs).unsqueeze(1), tensors, vm_tensors)
@@ -320,43 +289,12 @@ class BatchedPPO:
                        last_values[:, 0].numpy().astype(np.float32), self._last_episode_starts.copy(), episodes)
 
     # --- advantages and the update --------------------------------------------------------------------
-    def _advantages(self, r: Rollout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(advantages, returns, mc_returns, raw_advantages)``, ``(N, T)``: ``MBBRolloutBuffer``'s
-        arithmetic (SB3's GAE, float32, vectorised over the learners; the batch standardisation per learner)."""
-        values, rewards, starts = r.values.T.copy(), r.rewards.T.copy(), r.episode_starts.T.copy()
-        last_values, dones = r.last_values.reshape(self.n).copy(), r.last_dones.reshape(self.n)
-        steps = values.shape[0]
-        advantages = np.zeros_like(values)
-        last_gae_lam = 0
-        for step in reversed(range(steps)):
-            if step == steps - 1:
-                next_non_terminal = 1.0 - dones.astype(np.float32)
-                next_values = last_values
-            else:
-                next_non_terminal = 1.0 - starts[step + 1]
-                next_values = values[step + 1]
-            delta = rewards[step] + self.gamma * next_values * next_non_terminal - values[step]
-            last_gae_lam = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae_lam
-            advantages[step] = last_gae_lam
-        returns = advantages + values
-        mc = np.zeros_like(values)
-        running = last_values * (1.0 - dones.astype(np.float32))
-        for step in reversed(range(steps)):
-            running = rewards[step] + self.gamma * running
-            mc[step] = running
-            running = running * (1.0 - starts[step])
-        standardised = np.zeros_like(advantages)
-        for k in range(self.n):   # one learner's (T, 1) column at a time, as the buffer holds it
-            col = advantages[:, k:k + 1].copy()
-            standardised[:, k:k + 1] = (col - col.mean()) / (col.std() + 1e-8)
-        return standardised.T.copy(), returns.T.copy(), mc.T.copy(), advantages.T.copy()
-
     def train_on(self, rollout: Rollout) -> list[dict]:
         """``MBBPPO.train`` for every learner on its part of ``rollout``: the running normaliser (if any)
         takes the batch and the rollout's log-probabilities are recomputed with it; the ``-update`` rule
         (fine-tune V^M iff the batch's summed Monte-Carlo returns reach its summed V^M values); then
         :meth:`_update`. Returns (and appends to :attr:`history`) each learner's statistics."""
-        advantages, returns, mc, raw = self._advantages(rollout)
+        advantages, returns, mc, raw = compute_advantages(rollout, self.gamma, self.gae_lambda)
         log_probs = rollout.log_probs
         if self.features.running:
             self.features.update(rollout.observations)
@@ -364,7 +302,7 @@ class BatchedPPO:
                 tensors = self.params.tensors()
                 mean = self._mean(torch.from_numpy(rollout.observations), tensors)
                 std = torch.ones_like(mean) * tensors["log_std"].exp().unsqueeze(1)
-                log_probs = _normal_log_prob(torch.from_numpy(rollout.actions), mean, std).numpy()
+                log_probs = normal_log_prob(torch.from_numpy(rollout.actions), mean, std).numpy()
         fires = np.zeros(self.n, dtype=bool)
         if self.variant != "baseline":
             for k in range(self.n):
@@ -419,7 +357,7 @@ class BatchedPPO:
                 vm_tensors = self.vm.params.tensors() if vm_live else None
                 mean = self._mean(ob, tensors)
                 scale = torch.ones_like(mean) * tensors["log_std"].exp().unsqueeze(1)
-                log_prob = _normal_log_prob(ac, mean, scale)
+                log_prob = normal_log_prob(ac, mean, scale)
                 if self.has_critic or vm_live:
                     values = self._values(ob, tensors, vm_tensors)
                 else:
@@ -441,7 +379,7 @@ class BatchedPPO:
                     value_losses[k].append(vl[k])
                 if self.kl_stop is not None:
                     with torch.no_grad():
-                        kl = _normal_kl(batch[..., cut[6]:cut[7]], batch[..., cut[7]:cut[8]], mean, scale).mean(1).tolist()
+                        kl = normal_kl(batch[..., cut[6]:cut[7]], batch[..., cut[7]:cut[8]], mean, scale).mean(1).tolist()
                     for k in np.flatnonzero(active):
                         kls[k].append(kl[k])
                         if kl[k] >= self.kl_stop:   # skip this epoch's remaining minibatches
@@ -491,85 +429,6 @@ class BatchedPPO:
             if callback is not None and callback(self) is False:
                 break
         return self
-
-    # --- the SB3 bridge -------------------------------------------------------------------------------
-    @classmethod
-    def from_sb3(cls, models: Sequence, initialise: bool = True) -> "BatchedPPO":
-        """A batch of the SB3 ``MBBPPO`` models ``models`` (one arm, e.g. from ``build_model``, one env
-        each): their settings (which must agree), their envs (the monitored env inside each model's
-        ``DummyVecEnv``) and seeds, and (``initialise``) each model's weights, normaliser, V^M and Adam
-        state (:meth:`load_sb3`)."""
-        m0 = models[0]
-        for k, m in enumerate(models):
-            if m.env is None or m.env.num_envs != 1:
-                raise NotImplementedError(f"model {k}: the batched engine takes models with exactly one env")
-        settings = [cls._sb3_settings(m) for m in models]
-        for k, s in enumerate(settings):
-            diff = sorted(key for key in s if key != "value_model" and s[key] != settings[0][key])
-            if diff:
-                raise ValueError(f"model {k} differs from model 0 in {diff}: one batch trains one arm")
-        engine = cls([m.env.envs[0] for m in models], [m.seed for m in models], **settings[0])
-        if initialise:
-            for k, m in enumerate(models):
-                engine.load_sb3(k, m)
-        return engine
-
-    @staticmethod
-    def _sb3_settings(m) -> dict:
-        clip_range = m.clip_range(1.0)
-        if m.clip_range(0.0) != clip_range:
-            raise NotImplementedError("clip_range: the batched engine takes a constant, not a schedule")
-        policy_kwargs = {k: v for k, v in m.policy_kwargs.items() if k not in ("value_model",)}
-        return dict(variant=m.variant, value_model=m.value_model, learning_rate=m.learning_rate, n_steps=m.n_steps,
-                    batch_size=m.batch_size, n_epochs=m.n_epochs, gamma=m.gamma, gae_lambda=m.gae_lambda,
-                    clip_range=clip_range, ent_coef=m.ent_coef, vf_coef=m.vf_coef, max_grad_norm=m.max_grad_norm,
-                    kl_stop=m.kl_stop, policy_loss=m.policy_loss, forced_reset=m.forced_reset,
-                    policy_kwargs=policy_kwargs)
-
-    def load_sb3(self, k: int, model) -> None:
-        """Learner k takes an SB3 model's (or policy's) weights, normaliser state, V^M weights and Adam
-        moments and step counts. Its random streams stay its own (seeded by ``seeds[k]``)."""
-        policy = getattr(model, "policy", model)
-        state = policy.state_dict()
-        self.params.load_row(k, {name: state[name] for name in self.params.names})
-        self._frozen[k] = {name: state[name].clone() for name in self._frozen[k]}
-        self.features.load(k, policy.features_extractor)
-        vm = getattr(policy, "value_model", None)
-        if self.vm is not None and self.vm.params is not None:
-            self.vm.load(k, vm)
-        names = {id(p): name for name, p in policy.named_parameters()}
-        opt_state = policy.optimizer.state
-        self._load_adam(self.adam, k, opt_state, names, "")
-        if self.vm_adam is not None:
-            self._load_adam(self.vm_adam, k, opt_state, names, "value_model.")
-
-    def _load_adam(self, adam: BatchedAdam, k: int, opt_state, names: dict, prefix: str) -> None:
-        by_name = {names[id(p)]: s for p, s in opt_state.items() if id(p) in names}
-        if prefix:   # V^M tensors: the optimiser names them value_model.<its state-dict name>
-            wanted = {name: prefix + self.vm._sb3_name(name) for name in adam.params.names}
-        else:
-            wanted = {name: name for name in adam.params.names}
-        present = [w for w in wanted.values() if w in by_name and by_name[w]]
-        if not present:
-            adam.load_row(k, None, None, 0)
-            return
-        if len(present) != len(wanted) or len({float(by_name[w]["step"]) for w in present}) != 1:
-            raise NotImplementedError(f"learner {k}: the SB3 optimiser's tensors {prefix or 'policy'} have "
-                                      f"different Adam step counts; the batched engine keeps one per learner")
-        adam.load_row(k, {n: by_name[w]["exp_avg"] for n, w in wanted.items()},
-                      {n: by_name[w]["exp_avg_sq"] for n, w in wanted.items()}, int(by_name[present[0]]["step"]))
-
-    def to_sb3(self, k: int) -> dict[str, torch.Tensor]:
-        """Learner k as a state dict that the SB3 path's policy (``MBBPPO.policy`` of this arm) loads with
-        ``load_state_dict`` (strict): its trained tensors, the normaliser's buffers under each extractor
-        name SB3 registers, V^M (trained or as given) and the SB3 tensors it never trains."""
-        state = dict(self._frozen[k])
-        state.update(self.params.row(k))
-        for prefix in ("features_extractor.", "pi_features_extractor.", "vf_features_extractor."):
-            state.update({prefix + name: value for name, value in self.features.state_dict(k).items()})
-        if self.vm is not None:
-            state.update({"value_model." + name: value for name, value in self.vm.state_dict(k).items()})
-        return state
 
     def statistics(self, k: int) -> list[dict]:
         """Learner k's per-iteration statistics (the rows :meth:`train_on` returned)."""
