@@ -30,17 +30,27 @@ N_STEPS = 128
 pytestmark = pytest.mark.filterwarnings("ignore:You have specified a mini-batch size:UserWarning")
 
 
-def _sb3_model(variant="baseline", protocol="fair", options=None, seed=0, **overrides):
-    """The SB3 model of a car cell, as the runner builds it (``mbb_suite.experiments.cell``)."""
+def _sb3_model(variant="baseline", protocol="fair", options=None, seed=0, time_limit=None, **overrides):
+    """The SB3 model of a car cell, as the runner builds it (``mbb_suite.experiments.cell``);
+    ``time_limit``: its env truncates episodes after that many steps (SB3's time-limit bootstrap)."""
+    from gymnasium.wrappers import TimeLimit
+    from stable_baselines3.common.monitor import Monitor
+
+    from mbb_suite import envs
     from mbb_suite.experiments import cell
 
     cfg = cell.RunConfig(task="car", variant=variant, protocol=protocol, protocol_options=dict(options or {}),
                          seed=seed, overrides={"n_steps": N_STEPS, **overrides})
-    if hasattr(cell, "resolve"):   # the resolved-spec API
-        spec = cell.resolve(cfg)
-        return cell.build_model(spec, cell.make_env(spec))
-    task = cfg.load_task()
-    return cell.build_model(cfg, task, cell._make_env(task, cfg.seed))
+    new_api = hasattr(cell, "resolve")   # the resolved-spec API, else the earlier one
+    spec = cell.resolve(cfg) if new_api else None
+    task = spec.task if new_api else cfg.load_task()
+    if time_limit is None:
+        env = cell.make_env(spec) if new_api else cell._make_env(task, seed)
+    else:
+        env = Monitor(TimeLimit(envs.make(task), max_episode_steps=time_limit), info_keywords=("event",))
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    return cell.build_model(spec, env) if new_api else cell.build_model(cfg, task, env)
 
 
 def _relative_error(ours: dict, theirs: dict) -> float:
@@ -155,14 +165,16 @@ def test_independent_of_batch(variant, protocol, options):
         assert len({tuple(s) for s in runs[10].epochs_stopped}) > 1
 
 
-@pytest.mark.parametrize("variant,protocol,options", [
-    ("baseline", "fair", {}),
-    ("vi-fixed", "paper", {"forced_reset": "fresh"}),
+@pytest.mark.parametrize("variant,protocol,options,time_limit", [
+    ("baseline", "fair", {}, None),
+    ("vi-fixed", "paper", {"forced_reset": "fresh"}, None),
+    ("baseline", "fair", {}, 40),    # truncated episodes: r + gamma V^pi(final obs)
+    ("vi-update", "fair", {}, 40),   # ... and r + gamma V^M(final obs)
 ])
-def test_training_follows_sb3(variant, protocol, options):
+def test_training_follows_sb3(variant, protocol, options, time_limit):
     iterations = 2
-    engine = BatchedPPO.from_sb3([_sb3_model(variant, protocol, options, seed=s) for s in (5, 2)])
-    reference = _sb3_model(variant, protocol, options, seed=2)
+    engine = BatchedPPO.from_sb3([_sb3_model(variant, protocol, options, seed=s, time_limit=time_limit) for s in (5, 2)])
+    reference = _sb3_model(variant, protocol, options, seed=2, time_limit=time_limit)
     logged = []
     train = reference.train
 
@@ -180,6 +192,8 @@ def test_training_follows_sb3(variant, protocol, options):
         assert ours["policy_gradient_loss"] == pytest.approx(theirs["train/policy_gradient_loss"], rel=1e-3, abs=1e-5)
     episodes = [e for row in engine.statistics(1) for e in row["episodes"]]
     assert [(e["r"], e["l"]) for e in episodes] == [(e["r"], e["l"]) for e in reference.ep_info_buffer]
+    if time_limit:
+        assert sum(e["l"] == time_limit for e in episodes) >= 2, "the test meant episodes to be truncated"
 
 
 def test_to_sb3_loads_into_the_sb3_policy():
@@ -244,3 +258,18 @@ def test_refuses_what_it_does_not_support():
         BatchedPPO(env, [0], **{**settings, "policy_kwargs": {**settings["policy_kwargs"],
                                                               "optimizer_kwargs": {"weight_decay": 0.1}}})
     assert math.isinf(settings["max_grad_norm"])   # build_model's: the per-tensor clip is the optimiser's
+
+
+def test_engine_benchmark_reports_the_ratio(monkeypatch):
+    """``python -m mbb_suite.bench --only engine`` at a tiny budget: its report's structure (no timing asserts)."""
+    from mbb_suite import bench
+    from mbb_suite.bench import engine as engine_bench
+
+    cell = engine_bench._sb3_cell
+    monkeypatch.setattr(engine_bench, "ENGINE_LEARNERS", 2)
+    monkeypatch.setattr(engine_bench, "_sb3_cell", lambda variant, seed: cell(variant, seed, n_steps=64))
+    assert "engine" in bench.BENCHMARKS
+    out = bench.BENCHMARKS["engine"].fn(bench.Options(repeats=1))
+    assert set(out["arms"]) == {"vi-fixed", "baseline"}
+    assert out["ppo_throughput_ratio"] == min(arm["ratio"] for arm in out["arms"].values()) > 0
+    assert out["arms"]["baseline"]["n_steps"] == 64 and out["learners"] == 2

@@ -23,11 +23,12 @@ ENGINE_LEARNERS = 10
 ENGINE_ARMS = ("vi-fixed", "baseline")
 
 
-def _sb3_cell(variant: str, seed: int):
-    """The SB3 model of a car cell as the runner builds it (the resolved-spec API, or the earlier one)."""
+def _sb3_cell(variant: str, seed: int, **overrides):
+    """The SB3 model of a car cell as the runner builds it (the resolved-spec API, or the earlier one);
+    ``overrides``: hyper-parameters (the tests' tiny budgets)."""
     from mbb_suite.experiments import cell
 
-    cfg = cell.RunConfig(task="car", variant=variant, seed=seed)
+    cfg = cell.RunConfig(task="car", variant=variant, seed=seed, overrides=overrides)
     if hasattr(cell, "resolve"):
         spec = cell.resolve(cfg)
         return cell.build_model(spec, cell.make_env(spec))
