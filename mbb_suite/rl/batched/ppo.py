@@ -333,7 +333,6 @@ class BatchedPPO(SB3Bridge):
         obs = torch.from_numpy(r.observations)
         columns = [obs, torch.from_numpy(r.actions)] + [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).unsqueeze(-1)
                                                          for x in (log_probs, advantages, returns, r.values)]
-        rows = torch.arange(n).unsqueeze(1)
         vm_live = self.vm_trainable   # otherwise the (untrained) V^M values are the rollout's
         if self.kl_stop is not None:
             with torch.no_grad():
@@ -341,6 +340,9 @@ class BatchedPPO(SB3Bridge):
                 old_mean = self._mean(obs, tensors)
                 columns += [old_mean, torch.ones_like(old_mean) * tensors["log_std"].exp().unsqueeze(1)]
         table = torch.cat(columns, dim=-1)   # one gather per minibatch: obs | actions | logp | adv | ret | V | old mean | old std
+        width = table.shape[-1]
+        table = table.reshape(n * steps, width)
+        offsets = (torch.arange(n) * steps).unsqueeze(1)
         cut = np.cumsum([0, dim, act, 1, 1, 1, 1, act, act])
         pg_losses, value_losses, kls = ([[] for _ in range(n)] for _ in range(3))
         stopped = np.zeros(n, dtype=np.int64)
@@ -350,7 +352,7 @@ class BatchedPPO(SB3Bridge):
             active = np.ones(n, dtype=bool)
             for start in range(0, steps, bsz):
                 idx = order[:, start:start + bsz]
-                batch = table[rows, idx]
+                batch = table.index_select(0, (idx + offsets).reshape(-1)).view(n, idx.shape[1], width)
                 ob, ac = batch[..., cut[0]:cut[1]], batch[..., cut[1]:cut[2]]
                 old_log_prob, a, ret, rollout_values = (batch[..., cut[i]] for i in range(2, 6))
                 tensors = self.params.tensors()
