@@ -211,6 +211,32 @@ def test_to_sb3_loads_into_the_sb3_policy():
     torch.testing.assert_close(v_ours, v_theirs, rtol=1e-6, atol=1e-5)
 
 
+def test_export_sb3_saves_a_model_zip_sb3_resumes(tmp_path):
+    """A learner written into its cell's SB3 model and saved as ``model.zip``: SB3 loads it, and one more
+    iteration of that SB3 model from there (the same rollout and minibatches) is the learner's."""
+    from mbb_suite.rl.ppo import MBBPPO
+
+    options = {"kl_stop": 0.002}
+    engine = BatchedPPO.from_sb3([_sb3_model("vi-update", "fair", options, seed=s) for s in (8, 9)])
+    engine.iterate()
+    model = engine.export_sb3(1, _sb3_model("vi-update", "fair", options, seed=9))
+    model.save(tmp_path / "model.zip")
+    loaded = MBBPPO.load(tmp_path / "model.zip", device="cpu")
+    assert _relative_error(engine.to_sb3(1), loaded.policy.state_dict()) == 0.0
+    assert loaded.num_timesteps == N_STEPS and loaded.epochs_stopped == engine.epochs_stopped[1]
+    assert MBBPPO.saved_kl_stops(tmp_path / "model.zip") == engine.epochs_stopped[1]
+    # the exported optimiser state continues the learner's training exactly as the engine does
+    reference = engine.export_sb3(1, _sb3_model("vi-update", "fair", options, seed=9))
+    _, callback = reference._setup_learn(N_STEPS, callback=None)
+    reference.collect_rollouts(reference.env, callback, reference.rollout_buffer, reference.n_steps)
+    part = _snapshot(reference)
+    np.random.seed(5)
+    reference.train()
+    engine.np_rngs[1] = np.random.RandomState(5)
+    engine.train_on(_stack([_other(part, 1), part]))
+    assert _relative_error(engine.to_sb3(1), reference.policy.state_dict()) <= 1e-5
+
+
 def test_batched_adam_and_clipping_are_sb3s():
     """One learner's rows of the flat buffer step exactly as ``PerTensorClippedAdam`` steps its tensors;
     a masked learner is left as it was."""

@@ -49,7 +49,16 @@ buffers, ``share_features_extractor=False``, other extractors, optimisers, activ
 non-Box or non-flat spaces, a device other than the CPU, and an ``-update`` variant whose V^M is a
 callable with parameters other than a network V^M. The engine writes no cell folder yet: learner k's
 statistics are :meth:`BatchedPPO.statistics`, its weights :meth:`BatchedPPO.to_sb3` (a state dict the
-SB3 policy loads, so it can be saved as an SB3 ``model.zip``).
+SB3 policy loads); :meth:`BatchedPPO.export_sb3` writes it, with its Adam state and counters, into its
+cell's SB3 model, whose ``save`` then writes an SB3 ``model.zip`` that SB3 loads and resumes from.
+
+Usage (N cells of one arm, as the runner builds them; ``cell`` is ``mbb_suite.experiments.cell``)::
+
+    models = [cell.build_model(spec, cell.make_env(spec)) for spec in specs]   # seeds differ
+    engine = BatchedPPO.from_sb3(models)          # their envs, seeds, settings and initial weights
+    engine.learn(total_timesteps)                 # every learner takes total_timesteps env steps
+    rows = engine.statistics(k)                   # learner k's per-iteration statistics
+    engine.export_sb3(k, models[k]).save(path)    # learner k as an SB3 model.zip
 """
 
 from mbb_suite.rl.batched.ppo import BatchedPPO, Rollout

@@ -92,3 +92,31 @@ class SB3Bridge:
         if self.vm is not None:
             state.update({"value_model." + name: value for name, value in self.vm.state_dict(k).items()})
         return state
+
+    def export_sb3(self, k: int, model):
+        """Write learner k into the SB3 ``MBBPPO`` ``model`` of the same arm (e.g. a fresh ``build_model``
+        of its cell): the policy (:meth:`to_sb3`), the optimiser's Adam moments and step counts, and the
+        counters SB3 saves (``num_timesteps``, ``_n_updates``, ``epochs_stopped``, ``vm_updates``), so that
+        ``model.save(path)`` writes the learner as an SB3 ``model.zip`` a later SB3 run can resume from.
+        Returns ``model``."""
+        policy = model.policy
+        policy.load_state_dict(self.to_sb3(k))
+        named = dict(policy.named_parameters())
+        optimizer = policy.optimizer
+        optimizer.state.clear()
+        groups = [(self.adam, lambda name: name)]
+        if self.vm_adam is not None:
+            groups.append((self.vm_adam, lambda name: "value_model." + self.vm._sb3_name(name)))
+        for adam, sb3_name in groups:
+            if adam.steps[k] == 0:
+                continue   # never stepped: torch's Adam has no state for it either
+            p = adam.params
+            for name, o, s, shape in zip(p.names, p.offsets, p.sizes, p.shapes):
+                optimizer.state[named[sb3_name(name)]] = {
+                    "step": torch.tensor(float(adam.steps[k]), dtype=torch.float32),
+                    "exp_avg": adam.exp_avg[k, o:o + s].reshape(shape).clone(),
+                    "exp_avg_sq": adam.exp_avg_sq[k, o:o + s].reshape(shape).clone()}
+        model.num_timesteps, model._n_updates = self.num_timesteps, self.n_updates[k]
+        model.epochs_stopped = list(self.epochs_stopped[k])
+        model.vm_updates = list(self.vm_updates[k])
+        return model
