@@ -30,9 +30,10 @@ N_STEPS = 128
 pytestmark = pytest.mark.filterwarnings("ignore:You have specified a mini-batch size:UserWarning")
 
 
-def _sb3_model(variant="baseline", protocol="fair", options=None, seed=0, time_limit=None, **overrides):
+def _sb3_model(variant="baseline", protocol="fair", options=None, seed=0, time_limit=None, ghost=False, **overrides):
     """The SB3 model of a car cell, as the runner builds it (``mbb_suite.experiments.cell``);
-    ``time_limit``: its env truncates episodes after that many steps (SB3's time-limit bootstrap)."""
+    ``time_limit``: its env truncates episodes after that many steps (SB3's time-limit bootstrap);
+    ``ghost``: it fits a ghost V^pi."""
     from gymnasium.wrappers import TimeLimit
     from stable_baselines3.common.monitor import Monitor
 
@@ -40,7 +41,7 @@ def _sb3_model(variant="baseline", protocol="fair", options=None, seed=0, time_l
     from mbb_suite.experiments import cell
 
     cfg = cell.RunConfig(task="car", variant=variant, protocol=protocol, protocol_options=dict(options or {}),
-                         seed=seed, overrides={"n_steps": N_STEPS, **overrides})
+                         seed=seed, ghost_critic=True if ghost else None, overrides={"n_steps": N_STEPS, **overrides})
     new_api = hasattr(cell, "resolve")   # the resolved-spec API, else the earlier one
     spec = cell.resolve(cfg) if new_api else None
     task = spec.task if new_api else cfg.load_task()
@@ -65,7 +66,8 @@ def _snapshot(model) -> dict:
     return {"observations": buf.observations[:, 0].copy(), "actions": buf.actions[:, 0].copy(),
             "log_probs": buf.log_probs[:, 0].copy(), "values": buf.values[:, 0].copy(),
             "rewards": buf.rewards[:, 0].copy(), "episode_starts": buf.episode_starts[:, 0].copy(),
-            "last_values": np.float32(last[0]), "last_dones": np.bool_(model._last_episode_starts[0])}
+            "last_values": np.float32(last[0]), "last_dones": np.bool_(model._last_episode_starts[0]),
+            "last_observations": np.asarray(model._last_obs[0], dtype=np.float32).copy()}
 
 
 def _stack(parts: list[dict]) -> Rollout:
@@ -90,6 +92,7 @@ UPDATE_CASES = {
     "paper-vi-fixed": ("vi-fixed", "paper", {}, {}),                 # the reference network, its standardisation
     "paper-baseline-kl_stop": ("baseline", "paper", {"kl_stop": 0.002}, {}),   # the KL stop cuts epochs
     "paper-vi-fixed-grid": ("vi-fixed", "paper", {"vm_source": "reference-grid"}, {}),   # a grid V^M
+    "paper-vi-update-ghost": ("vi-update", "paper", {"kl_stop": 0.002}, {"ghost": True}),  # + the ghost V^pi
 }
 
 
@@ -116,6 +119,9 @@ def test_update_equals_sb3(case):
         stats = engine.train_on(_stack([_other(part, 1), part, _other(part, 2)]))[1]
         err = _relative_error(engine.to_sb3(1), reference.policy.state_dict())
         assert err <= 1e-5, f"{case}, iteration {iteration}: weights differ by {err:.2e} (relative)"
+        if engine.ghost is not None:   # the ghost's advantages of the batch (figures 5 and 6 read them)
+            np.testing.assert_allclose(engine.ghost.raw_advantages[1], reference.rollout_buffer.ghost_raw_advantages[:, 0],
+                                       rtol=1e-5, atol=1e-5)
         logged = reference.logger.name_to_value
         assert stats["policy_gradient_loss"] == pytest.approx(logged["train/policy_gradient_loss"], rel=1e-4, abs=1e-6)
         assert stats["value_loss"] == pytest.approx(logged["train/value_loss"], rel=1e-4)
@@ -142,15 +148,15 @@ def _engine(seeds, variant, protocol, options=None, **overrides) -> BatchedPPO:
                       initial_log_std=initial_log_std(task), **settings)
 
 
-@pytest.mark.parametrize("variant,protocol,options", [
-    ("baseline", "paper", {"kl_stop": 0.002}),   # running normaliser, forced resets, the masked KL stop
-    ("vi-update", "fair", {}),                   # a trained V^M copy per learner
+@pytest.mark.parametrize("variant,protocol,options,ghost", [
+    ("baseline", "paper", {"kl_stop": 0.002}, False),   # running normaliser, forced resets, the masked KL stop
+    ("vi-update", "fair", {}, True),                    # a trained V^M copy per learner, a ghost V^pi
 ])
-def test_independent_of_batch(variant, protocol, options):
+def test_independent_of_batch(variant, protocol, options, ghost):
     iterations = 3
     runs = {}
     for n in (1, 3, 10):
-        engine = _engine(list(range(n)), variant, protocol, options)
+        engine = _engine(list(range(n)), variant, protocol, options, ghost=ghost)
         for _ in range(iterations):
             engine.iterate()
         runs[n] = engine
@@ -159,6 +165,8 @@ def test_independent_of_batch(variant, protocol, options):
         assert runs[n].statistics(0) == alone.statistics(0), f"learner 0's statistics differ alone and among {n}"
         ours, theirs = runs[n].to_sb3(0), alone.to_sb3(0)
         assert all(torch.equal(ours[k], theirs[k]) for k in theirs), f"learner 0's weights differ alone and among {n}"
+        if ghost:
+            assert np.array_equal(runs[n].ghost.raw_advantages[0], alone.ghost.raw_advantages[0])
     # the batch really was mixed: other learners saw other episodes and (with the KL stop) other cut epochs
     assert runs[3].statistics(1) != runs[3].statistics(0)
     if options.get("kl_stop"):
@@ -268,8 +276,9 @@ def test_refuses_what_it_does_not_support():
     from mbb_suite import envs
 
     env = [envs.make("car")]
-    with pytest.raises(NotImplementedError, match="ghost_critic"):
-        BatchedPPO(env, [0], **{**settings, "policy_kwargs": {**settings["policy_kwargs"], "ghost_critic": True}})
+    with pytest.raises(ValueError, match="ghost_critic"):
+        BatchedPPO(env, [0], **{**settings, "variant": "baseline", "value_model": None,
+                                "policy_kwargs": {**settings["policy_kwargs"], "ghost_critic": True}})
     with pytest.raises(NotImplementedError, match="learning_rate"):
         BatchedPPO(env, [0], **{**settings, "learning_rate": lambda progress: 3e-4 * progress})
     with pytest.raises(NotImplementedError, match="target_kl"):

@@ -16,6 +16,8 @@ learner axis), and per learner everything SB3 keeps per model. The algorithm, pe
    per-learner batch standardisation.
 3. **Normaliser**: a running mean/std (``RunningNormFeatures``, the ``paper`` protocol's baseline and
    grid-V^M input) takes learner k's batch; the rollout's log-probabilities are recomputed with it.
+   An MBB learner with a ghost V^pi (``ghost_critic=True``, :mod:`.ghost`) then fits it to the batch on
+   its own streams (its advantages in ``engine.ghost.raw_advantages``); the policy's steps do not change.
 4. **Update rule**: an ``-update`` learner fine-tunes its own V^M copy this iteration iff its summed
    Monte-Carlo returns reach its summed V^M values (D8).
 5. **Update** (``MBBPPO._update``): ``n_epochs`` x minibatches of learner k's own permutation (from a
@@ -40,10 +42,11 @@ Supported (as :class:`mbb_suite.rl.ppo.MBBPPO` with the SB3 arguments ``build_mo
   ``ent_coef``, ``gamma``, ``gae_lambda``, ``n_steps``, ``batch_size`` (a partial last minibatch too),
   ``n_epochs``, constant ``learning_rate`` and ``clip_range``, SB3's global ``max_grad_norm``,
   ``optimizer_class`` ``Adam`` or ``PerTensorClippedAdam`` (``eps``, ``betas``, ``max_grad_norm``),
-  ``net_arch`` (any pi/vf widths), ``activation_fn`` Tanh/ReLU, ``ortho_init``, ``log_std_init``.
+  ``net_arch`` (any pi/vf widths), ``activation_fn`` Tanh/ReLU, ``ortho_init``, ``log_std_init``;
+* the ghost V^pi of the MBB variants (``ghost_critic=True``: the cells that replay or snapshot for fig5).
 
-Refused with ``NotImplementedError`` naming the option: the ghost V^pi (``ghost_critic=True``: cells
-that replay, snapshot for fig5 or probe gradients train with SB3), ``batch_hooks`` (there are none),
+Refused with ``NotImplementedError`` naming the option: ``batch_hooks`` (the gradient probe of fig6:
+``from_sb3`` refuses a model that has them; those cells train with SB3),
 learning-rate / clip-range schedules, ``use_sde``, ``target_kl``, ``clip_range_vf``, other rollout
 buffers, ``share_features_extractor=False``, other extractors, optimisers, activations or policies,
 non-Box or non-flat spaces, a device other than the CPU, and an ``-update`` variant whose V^M is a

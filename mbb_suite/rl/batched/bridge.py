@@ -4,6 +4,7 @@ learner k back out as the state dict the SB3 policy loads (:meth:`SB3Bridge.to_s
 
 from __future__ import annotations
 
+import copy
 from typing import Sequence
 
 import torch
@@ -64,6 +65,12 @@ class SB3Bridge:
         self._load_adam(self.adam, k, opt_state, names, "")
         if self.vm_adam is not None:
             self._load_adam(self.vm_adam, k, opt_state, names, "value_model.")
+        if self.ghost is not None:
+            self.ghost.params.load_row(k, {name: state[name] for name in self.ghost.params.names})
+            ghost_state = getattr(model, "ghost_optimizer", None)
+            self._load_adam(self.ghost.adam, k, ghost_state.state if ghost_state else {}, names, "")
+            if getattr(model, "_ghost_rng", None) is not None:   # the ghost's minibatch stream, as far as it got
+                self.ghost.rngs[k] = copy.deepcopy(model._ghost_rng)
 
     def _load_adam(self, adam: BatchedAdam, k: int, opt_state, names: dict, prefix: str) -> None:
         by_name = {names[id(p)]: s for p, s in opt_state.items() if id(p) in names}
@@ -91,6 +98,8 @@ class SB3Bridge:
             state.update({prefix + name: value for name, value in self.features.state_dict(k).items()})
         if self.vm is not None:
             state.update({"value_model." + name: value for name, value in self.vm.state_dict(k).items()})
+        if self.ghost is not None:
+            state.update(self.ghost.state_dict(k))
         return state
 
     def export_sb3(self, k: int, model):

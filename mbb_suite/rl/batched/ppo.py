@@ -18,6 +18,7 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 
 from mbb_suite.rl.batched.bridge import SB3Bridge
 from mbb_suite.rl.batched.features import BatchedFeatures
+from mbb_suite.rl.batched.ghost import BatchedGhost
 from mbb_suite.rl.batched.rollout import Rollout, advantages as compute_advantages, normal_kl, normal_log_prob
 from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, clip_global, clip_per_tensor, mlp
 from mbb_suite.rl.batched.value import batched_value
@@ -107,9 +108,9 @@ class BatchedPPO(SB3Bridge):
         for key in kw:
             if key not in POLICY_KWARGS:
                 raise NotImplementedError(f"policy_kwargs {key!r}: not supported by the batched engine")
-        if kw.pop("ghost_critic", False):
-            raise NotImplementedError("ghost_critic: the batched engine trains no ghost V^pi (build the cells "
-                                      "that need one, replays / snapshots / the gradient probe, with SB3)")
+        ghost_critic = bool(kw.pop("ghost_critic", False))
+        if ghost_critic and variant == "baseline":
+            raise ValueError("ghost_critic: the baseline has its own V^pi; a ghost V^pi is for the MBB variants")
         if not kw.pop("share_features_extractor", True):
             raise NotImplementedError("share_features_extractor=False: the batched engine shares the extractor")
         kw.pop("value_model", None)   # MBBPPO's own injection, given as value_model= here
@@ -126,6 +127,7 @@ class BatchedPPO(SB3Bridge):
             raise NotImplementedError(f"optimizer_class {optimizer_class!r}: the batched engine has Adam and "
                                       f"PerTensorClippedAdam")
         opt = dict(kw.get("optimizer_kwargs") or ({"eps": 1e-5} if optimizer_class is torch.optim.Adam else {}))
+        ghost_settings = {"eps": 1e-5, "max_grad_norm": 0.5, "betas": (0.9, 0.999), **opt}   # MBBPPO._train_ghost's
         self.per_tensor_clip = opt.pop("max_grad_norm", 0.5) if optimizer_class is PerTensorClippedAdam else None
         self.adam_eps, self.adam_betas = float(opt.pop("eps", 1e-8)), tuple(opt.pop("betas", (0.9, 0.999)))
         if opt:
@@ -150,6 +152,10 @@ class BatchedPPO(SB3Bridge):
         self.vm_trainable = variant.endswith("-update") and self.vm is not None and self.vm.params is not None
         self.vm_adam = (BatchedAdam(self.vm.params, self.learning_rate, self.adam_betas, self.adam_eps)
                         if self.vm_trainable else None)
+
+        self.ghost = None if not ghost_critic else BatchedGhost(
+            self.seeds, self.obs_dim, self.learning_rate, ghost_settings["eps"], ghost_settings["betas"],
+            ghost_settings["max_grad_norm"])
 
         # --- per learner: SB3's initial weights and random streams for its seed ------------------------
         self.generators = [torch.Generator() for _ in range(self.n)]   # actions (torch's global stream in SB3)
@@ -286,7 +292,8 @@ class BatchedPPO(SB3Bridge):
             v = self._values(batch, tensors, vm_tensors)[k, 0]
             rewards[k, t] = float(torch.tensor(rewards[k, t]) + self.gamma * v)
         return Rollout(observations, actions, log_probs.astype(np.float32), values, rewards, starts,
-                       last_values[:, 0].numpy().astype(np.float32), self._last_episode_starts.copy(), episodes)
+                       last_values[:, 0].numpy().astype(np.float32), self._last_episode_starts.copy(), episodes,
+                       self._last_obs.copy())
 
     # --- advantages and the update --------------------------------------------------------------------
     def train_on(self, rollout: Rollout) -> list[dict]:
@@ -303,6 +310,13 @@ class BatchedPPO(SB3Bridge):
                 mean = self._mean(torch.from_numpy(rollout.observations), tensors)
                 std = torch.ones_like(mean) * tensors["log_std"].exp().unsqueeze(1)
                 log_probs = normal_log_prob(torch.from_numpy(rollout.actions), mean, std).numpy()
+        if self.ghost is not None:   # MBBPPO._train_ghost: on the renormalised features, its own streams
+            if rollout.last_observations is None:
+                raise ValueError("a ghost V^pi needs the rollout's last_observations (the observations at the cut)")
+            with torch.no_grad():
+                feats = self.features(torch.from_numpy(rollout.observations))
+                last = self.features(torch.from_numpy(np.asarray(rollout.last_observations, dtype=np.float32)).unsqueeze(1))
+            self.ghost.train(feats, last, rollout, self.gamma, self.gae_lambda, self.n_epochs, self.batch_size)
         fires = np.zeros(self.n, dtype=bool)
         if self.variant != "baseline":
             for k in range(self.n):

@@ -19,7 +19,8 @@ class Rollout:
     """One rollout of N learners, learner axis first (float32 unless said): ``observations (N, T, D)`` raw,
     ``actions (N, T, A)`` as sampled (unclipped), ``log_probs``/``values``/``rewards``/``episode_starts``
     ``(N, T)`` (rewards with SB3's time-limit bootstrap added), ``last_values (N,)`` the values at the
-    cut, ``last_dones (N,)`` bool, ``episodes[k]`` the episodes learner k finished (``r``, ``l``, ``event``)."""
+    cut, ``last_dones (N,)`` bool, ``episodes[k]`` the episodes learner k finished (``r``, ``l``, ``event``),
+    ``last_observations (N, D)`` the observations at the cut (needed only by a ghost V^pi)."""
 
     observations: np.ndarray
     actions: np.ndarray
@@ -30,6 +31,7 @@ class Rollout:
     last_values: np.ndarray
     last_dones: np.ndarray
     episodes: list = field(default_factory=list)
+    last_observations: "np.ndarray | None" = None   # (N, D), the observations at the cut (for a ghost V^pi)
 
 
 def normal_log_prob(actions: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
