@@ -93,15 +93,30 @@ UPDATE_CASES = {
     "paper-baseline-kl_stop": ("baseline", "paper", {"kl_stop": 0.002}, {}),   # the KL stop cuts epochs
     "paper-vi-fixed-grid": ("vi-fixed", "paper", {"vm_source": "reference-grid"}, {}),   # a grid V^M
     "paper-vi-update-ghost": ("vi-update", "paper", {"kl_stop": 0.002}, {"ghost": True}),  # + the ghost V^pi
+    "fair-baseline-entropy": ("baseline", "fair", {}, {"ent_coef": 0.01}),
+    "sb3-defaults": ("baseline", None, {}, {}),   # MBBPPO as SB3 builds it: Adam, the global clip 0.5, no scaling
 }
+
+
+def _case_model(case: str, seed: int):
+    variant, protocol, options, overrides = UPDATE_CASES[case]
+    if protocol is not None:
+        return _sb3_model(variant, protocol, options, seed=seed, **overrides)
+    from stable_baselines3.common.monitor import Monitor
+
+    from mbb_suite import envs
+    from mbb_suite.rl.ppo import MBBPPO
+
+    env = Monitor(envs.make("car"))
+    return MBBPPO("MlpPolicy", env, n_steps=N_STEPS, batch_size=64, seed=seed, device="cpu")
 
 
 @pytest.mark.parametrize("case", list(UPDATE_CASES))
 def test_update_equals_sb3(case):
     variant, protocol, options, overrides = UPDATE_CASES[case]
     seeds = (7, 3, 11)   # learner 1 is the SB3 cell's seed 3
-    reference = _sb3_model(variant, protocol, options, seed=3, **overrides)
-    engine = BatchedPPO.from_sb3([_sb3_model(variant, protocol, options, seed=s, **overrides) for s in seeds])
+    reference = _case_model(case, seed=3)
+    engine = BatchedPPO.from_sb3([_case_model(case, seed=s) for s in seeds])
     assert _relative_error(engine.to_sb3(1), reference.policy.state_dict()) == 0.0   # the same initial weights
     _, callback = reference._setup_learn(2 * N_STEPS, callback=None)
     for iteration in range(2):
