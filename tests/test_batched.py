@@ -188,6 +188,24 @@ def test_independent_of_batch(variant, protocol, options, ghost):
         assert len({tuple(s) for s in runs[10].epochs_stopped}) > 1
 
 
+def test_independent_of_batch_whatever_the_threads():
+    """The engine computes on one torch thread whatever the caller set (with two, torch splits some
+    reductions by their number of rows), and restores the caller's setting."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = {}
+        for n in (1, 3):
+            engine = _engine(list(range(n)), "baseline", "paper")
+            engine.iterate()
+            engine.iterate()
+            runs[n] = engine
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert runs[3].statistics(0) == runs[1].statistics(0)
+
+
 @pytest.mark.parametrize("variant,protocol,options,time_limit", [
     ("baseline", "fair", {}, None),
     ("vi-fixed", "paper", {"forced_reset": "fresh"}, None),

@@ -27,7 +27,8 @@ learner axis), and per learner everything SB3 keeps per model. The algorithm, pe
    the threshold skips its epoch's remaining minibatches (masked: the others go on).
 
 A learner's numbers do not depend on the other learners of its batch (``tests/test_batched.py``:
-bitwise alone = in a batch of 3 = of 10), and its update equals ``MBBPPO._update`` on the same rollout
+bitwise alone = in a batch of 3 = of 10; the engine computes on one torch thread, as the runner does,
+since with more torch splits some reductions by their number of rows), and its update equals ``MBBPPO._update`` on the same rollout
 and minibatch order (weights to <= 1e-5 relative, in practice ~1e-7).
 
 Supported (as :class:`mbb_suite.rl.ppo.MBBPPO` with the SB3 arguments ``build_model`` passes):

@@ -7,6 +7,7 @@ SB3 bridge (:meth:`BatchedPPO.from_sb3`, :meth:`BatchedPPO.load_sb3`, :meth:`Bat
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Sequence
 
@@ -32,6 +33,22 @@ UNSUPPORTED = ("use_sde", "sde_sample_freq", "target_kl", "clip_range_vf", "roll
 POLICY_KWARGS = ("net_arch", "activation_fn", "ortho_init", "log_std_init", "features_extractor_class",
                  "features_extractor_kwargs", "optimizer_class", "optimizer_kwargs", "share_features_extractor",
                  "ghost_critic", "value_model")
+
+
+def one_thread(method):
+    """Run ``method`` with one torch intra-op thread (restored after): with more, torch splits some
+    reductions by the number of rows, and a learner's numbers would depend on its batch's size."""
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        threads = torch.get_num_threads()
+        if threads == 1:
+            return method(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return method(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+    return wrapper
 
 
 def _constant(value, name: str) -> float:
@@ -223,6 +240,7 @@ class BatchedPPO(SB3Bridge):
             self._ep_return[k], self._ep_length[k] = 0.0, 0
         self._last_episode_starts = np.ones(self.n, dtype=bool)
 
+    @one_thread
     @torch.no_grad()
     def collect(self) -> Rollout:
         """``n_steps`` env steps of every learner (SB3's ``collect_rollouts`` through a one-env
@@ -296,6 +314,7 @@ class BatchedPPO(SB3Bridge):
                        self._last_obs.copy())
 
     # --- advantages and the update --------------------------------------------------------------------
+    @one_thread
     def train_on(self, rollout: Rollout) -> list[dict]:
         """``MBBPPO.train`` for every learner on its part of ``rollout``: the running normaliser (if any)
         takes the batch and the rollout's log-probabilities are recomputed with it; the ``-update`` rule
