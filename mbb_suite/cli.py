@@ -183,6 +183,16 @@ LAZY_COMMANDS = {
     "replay": ("mbb_suite.viz.rerun", "add_replay_parser", "record episodes of a task into a Rerun .rrd file"),
 }
 
+# The stored evidence (docs/archive.md, D13): the archive of finished cells, runs against it, videos.
+LAZY_COMMANDS.update({
+    "archive": ("mbb_suite.experiments.archive", "add_archive_parser",
+                "the archive of finished cells (baselines/archive): add, verify, list"),
+    "compare": ("mbb_suite.experiments.compare", "add_compare_parser",
+                "overlay your runs on an archived cell's band (IQM, bootstrap CI)"),
+    "video": ("mbb_suite.viz.video", "add_video_parser",
+              "render episodes of a trained run (or an archived cell) to an MP4 or GIF"),
+})
+
 
 def _add_lazy(sub, names, load) -> None:
     """The real parsers of the commands in ``load`` (None: all), placeholders for the others."""
@@ -249,6 +259,7 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     _add_lazy(sub, ("vi", "mpc", "fit", "import-reference", "train", "eval"), load)
     preflight.add_preflight_parser(sub)
     _add_lazy(sub, ("sweep", "ablations", "curves", "figure", "replay"), load)
+    _add_lazy(sub, ("archive", "compare", "video"), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too
         dests = {action.dest for action in command._actions}
         if "task" in dests and "set" not in dests and name != "demo":

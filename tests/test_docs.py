@@ -152,11 +152,23 @@ def _parse(argv: list[str]) -> str | None:
         return err.getvalue().strip().splitlines()[-1] if err.getvalue().strip() else f"exit {exc.code}"
     if getattr(args, "placeholder", False):
         return f"command {command!r} parsed by its placeholder, not its real parser"
-    known = set(_parser(command)._option_string_actions) | set(_subparser(command)._option_string_actions)
+    known = set(_parser(command)._option_string_actions) | _options_below(_subparser(command))
     for word in argv:   # argparse accepts "--time" for "--timesteps": the docs spell options out
         if word.startswith("--") and len(word) > 2 and word.split("=", 1)[0] not in known:
             return f"option {word.split('=', 1)[0]!r} is not spelled out as {command} defines it"
     return None
+
+
+def _options_below(parser) -> set:
+    """The option strings of ``parser`` and of its own sub-commands (``mbb-suite archive add ...``)."""
+    import argparse
+
+    known = set(parser._option_string_actions)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                known |= _options_below(sub)
+    return known
 
 
 def _subparser(command: str):
