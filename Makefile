@@ -28,8 +28,11 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+# make test: the fast tests on every core (pytest-xdist; TEST_WORKERS=1 for one worker, 0 for none); each
+# worker has its own data folder and working directory (tests/conftest.py). make test-slow: one process.
+TEST_WORKERS ?= auto
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow

@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
 
-from mbb_suite._io import quiet_mujoco_log as _quiet_mujoco_log  # noqa: E402
+from mbb_suite.io.console import quiet_mujoco_log as _quiet_mujoco_log  # noqa: E402
 from mbb_suite.envs import register as _register  # noqa: E402
 
 _register()

@@ -1,7 +1,7 @@
 """The ``mbb-suite`` command line: ``mbb-suite <command> --help`` for each command.
 
 Errors. A *user error* prints one line ``error: <message>`` to stderr and exits 2: a bad argument
-(:class:`mbb_suite._io.UserError`, e.g. ``--lam must be in [0, 1], got 1.5``), a bad task or sweep
+(:class:`mbb_suite.io.checks.UserError`, e.g. ``--lam must be in [0, 1], got 1.5``), a bad task or sweep
 file (:class:`mbb_suite.task.TaskError`), an artifact that does not match the task or is missing
 (the loaders' ``ValueError`` / ``FileNotFoundError``). These are exactly the exception types
 :data:`USER_ERRORS` (``ValueError`` covers ``UserError`` and ``TaskError``); anything else is a bug
@@ -27,7 +27,8 @@ import sys
 import traceback
 from pathlib import Path
 
-from mbb_suite._io import check_int, check_number, quiet_mujoco_log
+from mbb_suite.io.checks import check_int, check_number
+from mbb_suite.io.console import quiet_mujoco_log
 
 USER_ERRORS = (ValueError, FileNotFoundError)   # UserError and TaskError are ValueErrors
 
@@ -180,7 +181,7 @@ LAZY_COMMANDS = {
                "plot learning curves (mean +- std over seeds) of result cells"),
     "figure": ("mbb_suite.experiments.paper", "add_figure_parser",
                "reproduce a figure/table of the paper (runs its sweep, then plots)"),
-    "replay": ("mbb_suite.viz.rerun", "add_replay_parser", "record episodes of a task into a Rerun .rrd file"),
+    "replay": ("mbb_suite.viz.replay", "add_replay_parser", "record episodes of a task into a Rerun .rrd file"),
 }
 
 # The stored evidence (docs/archive.md, D13): the archive of finished cells, runs against it, videos.

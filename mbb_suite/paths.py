@@ -62,7 +62,7 @@ def output_path(out: "str | Path | None", default_name: str, force: bool = False
     A target inside the shipped ``baselines/`` folder that already exists is refused unless
     ``force`` (``UserError`` naming the file), so a shipped artifact is only replaced on purpose.
     """
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
 
     path = Path(out).expanduser() if out is not None else user_data_dir() / default_name
     if in_baselines(path) and path.exists() and not force:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mbb_suite import cli
-from mbb_suite._io import UserError
+from mbb_suite.io.checks import UserError
 from mbb_suite.experiments import ablations
 from mbb_suite.experiments import cell as cell_lib
 from mbb_suite.experiments import ledger as ledger_lib

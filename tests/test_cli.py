@@ -61,7 +61,7 @@ def test_help_lists_every_command_and_exits_0(capsys):
 
 
 def test_a_command_stopped_by_a_signal_exits_130(monkeypatch, capsys):
-    from mbb_suite._io import Interrupted
+    from mbb_suite.io.signals import Interrupted
 
     def stopped(args):
         raise Interrupted("results/car/ppo-baseline-lam1/seed0: stopped (SIGTERM), checkpoint at 512 steps")

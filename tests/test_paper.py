@@ -255,7 +255,7 @@ def test_budget_label_counts_the_seeds_a_target_used():
 
 
 def test_tasks_runs_only_those_panels_of_a_target(quick, monkeypatch):
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
     from mbb_suite.experiments import runner
     from mbb_suite.experiments.paper import Budget
 
@@ -298,7 +298,7 @@ def test_an_option_trains_its_own_cells_into_its_own_figure(quick):
 
 
 def test_a_bad_option_is_refused_naming_it(capsys):
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
     from mbb_suite.experiments.paper import Budget
 
     with pytest.raises(UserError, match="forced_reset"):

@@ -8,7 +8,7 @@ import torch
 from stable_baselines3 import PPO
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import UserError
+from mbb_suite.io.checks import UserError
 from mbb_suite.experiments import runner
 from mbb_suite.experiments.runner import RunConfig
 from mbb_suite.rl import protocol

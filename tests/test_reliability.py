@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mbb_suite import _io, cli
-from mbb_suite._io import FileLock, Interrupted, LockedError, UserError
+from mbb_suite import cli
+from mbb_suite.io.checks import UserError
+from mbb_suite.io.locks import FileLock, LockedError
+from mbb_suite.io.signals import STOP, Interrupted
 from mbb_suite.experiments import curves, runner
 from mbb_suite.experiments.sweep import SweepInterrupted, load_sweep, run_sweep
 
@@ -163,7 +165,7 @@ def test_a_signal_stops_a_cell_at_a_checkpoint_and_it_resumes(tmp_path, monkeypa
     handler = signal.getsignal(signal.SIGTERM)
     with pytest.raises(Interrupted, match="SIGTERM.*checkpoint at 512 steps"):
         runner.train(cfg)
-    assert signal.getsignal(signal.SIGTERM) is handler and not _io.STOP.is_set()
+    assert signal.getsignal(signal.SIGTERM) is handler and not STOP.is_set()
     run_dir = cfg.run_dir()
     assert (run_dir / "checkpoint.zip").exists() and not (run_dir / "DONE").exists()
     assert not (run_dir / "lock").exists()
@@ -207,7 +209,7 @@ def test_a_signal_stops_a_sweep_running_cells_checkpoint_queued_never_start(tmp_
     thread.join()
     status = {r["cell"].split("/")[-1]: r["status"] for r in err.value.results}
     assert status == {"seed0": "interrupted", "seed1": "not started", "seed2": "not started"}
-    assert "SIGINT" in str(err.value) and not _io.STOP.is_set()
+    assert "SIGINT" in str(err.value) and not STOP.is_set()
     assert (cell / "seed0" / "checkpoint.zip").exists() and not (cell / "seed0" / "lock").exists()
     assert not (cell / "seed1").exists() and not (cell / "seed2").exists()
     curves.read_progress(cell / "seed0" / "progress.csv")   # strictly increasing
@@ -256,7 +258,7 @@ IDLE_POOL = """
 import os, sys, threading, time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from mbb_suite._io import init_worker_process
+from mbb_suite.io.signals import init_worker_process
 for _ in range(3):   # a parent with threads: its death signal comes once per thread
     threading.Thread(target=time.sleep, args=(600,), daemon=True).start()
 pool = ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=init_worker_process,
@@ -297,7 +299,7 @@ def test_mpc_generate_stops_on_a_signal_and_resumes(tmp_path):
         data.generate("car", out, starts=starts, workers=2, chunk_size=1, progress=False)
     thread.join()
     kept = len(list(parts.glob("chunk_*.npz")))
-    assert 1 <= kept < len(starts) and not out.exists() and not _io.STOP.is_set()
+    assert 1 <= kept < len(starts) and not out.exists() and not STOP.is_set()
     assert data.generate("car", out, starts=starts, workers=1, chunk_size=1, progress=False) == out
     with np.load(out) as z:
         assert len(z["starts"]) == len(starts)

@@ -153,7 +153,7 @@ def test_td3_cell_stopped_by_a_signal_resumes_where_it_stopped(tmp_path, monkeyp
     import os
     import signal
 
-    from mbb_suite._io import Interrupted
+    from mbb_suite.io.signals import Interrupted
 
     cfg = _cfg(tmp_path, algo="td3", timesteps=2000, eval_every=10**6, checkpoint_every=500,
                overrides={"learning_starts": 1500, "batch_size": 64, "buffer_size": 5000})

@@ -96,7 +96,7 @@ def test_bad_sweep_extras_name_the_field(tmp_path, line, field):
 def test_a_sweep_built_in_python_refuses_a_bad_cell_before_running_any(tmp_path):
     from dataclasses import replace
 
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
 
     sweep = replace(load_sweep(_write(tmp_path)), lams=(1.5,))
     with pytest.raises(UserError, match=r"--lam must be in \[0, 1\], got 1.5"):
@@ -113,7 +113,7 @@ def test_sweep_progress_is_one_line_per_cell(tmp_path, capsys):
 
 
 def test_a_sweep_selects_a_protocol_and_flips_one_option(tmp_path):
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
 
     def cells(top):   # top-level fields go before the [overrides.ppo] table
         text = SWEEP.replace("[overrides.ppo]", top + "\n[overrides.ppo]")

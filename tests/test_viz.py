@@ -13,7 +13,7 @@ import mbb_suite  # noqa: F401  (registers the envs)
 from mbb_suite import envs
 from mbb_suite.envs import EVENTS
 from mbb_suite.experiments import policies
-from mbb_suite.viz import rerun as viz
+from mbb_suite.viz import replay, rerun as viz
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 
@@ -201,7 +201,7 @@ def test_quadrotor_two_episodes_with_predicted_paths(tmp_path):
 
 def test_replay_cli(tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="mbb-suite")
-    viz.add_replay_parser(parser.add_subparsers(dest="command", required=True))
+    replay.add_replay_parser(parser.add_subparsers(dest="command", required=True))
     out = tmp_path / "runs" / "trap_goal.rrd"
     args = parser.parse_args(["replay", "--task", "trap_goal", "--policy", "random", "--episodes", "2",
                               "--seed", "3", "--out", str(out)])

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from mbb_suite._io import interactive
+from mbb_suite.io.console import interactive
 
 
 def render_observations(task, states: np.ndarray, progress: bool = True) -> tuple[np.ndarray, np.ndarray]:

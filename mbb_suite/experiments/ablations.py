@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mbb_suite._io import UserError, check_int, write_text
+from mbb_suite.io.atomic import write_text
+from mbb_suite.io.checks import UserError, check_int
 from mbb_suite.experiments.ablations_table import markdown, plot
 from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, own_ledger, read_ledger, read_ledgers, read_table,
                                           recorded, seed_result, write_ledger, write_table)

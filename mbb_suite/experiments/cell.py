@@ -21,7 +21,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 
 from mbb_suite import envs, task as task_lib, value
-from mbb_suite._io import UserError, check_choice, check_int, check_number
+from mbb_suite.io.checks import UserError, check_choice, check_int, check_number
 from mbb_suite.paths import data_dir
 from mbb_suite.rl import MBBPPO, MBBTD3, PerTensorClippedAdam, TaskScaledFeatures, initial_log_std
 from mbb_suite.rl import protocol as protocol_lib

@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mbb_suite import envs
-from mbb_suite._io import check_int
+from mbb_suite.io.checks import check_int
 from mbb_suite.envs import EVENTS
 from mbb_suite.experiments.policies import make_policy
 

@@ -20,7 +20,8 @@ import csv
 from dataclasses import dataclass
 from pathlib import Path
 
-from mbb_suite._io import UserError, write_text
+from mbb_suite.io.atomic import write_text
+from mbb_suite.io.checks import UserError
 
 
 @dataclass(frozen=True)

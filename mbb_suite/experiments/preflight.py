@@ -19,7 +19,7 @@ from numbers import Real
 
 import numpy as np
 
-from mbb_suite._io import check_int
+from mbb_suite.io.checks import check_int
 
 __all__ = ["OUTCOMES", "preflight", "wilson_interval", "format_report", "add_preflight_parser"]
 

@@ -51,8 +51,11 @@ from tqdm import tqdm
 
 import mbb_suite
 from mbb_suite import envs, task as task_lib
-from mbb_suite._io import (STOP, FileLock, Interrupted, UserError, atomic_path, check_choice, quiet_mujoco_log,
-                           stop_on_signals, stop_reason, write_text)
+from mbb_suite.io.atomic import atomic_path, write_text
+from mbb_suite.io.checks import UserError, check_choice
+from mbb_suite.io.console import quiet_mujoco_log
+from mbb_suite.io.locks import FileLock
+from mbb_suite.io.signals import STOP, Interrupted, stop_on_signals, stop_reason
 # The cell's configuration and model (re-exported: ``runner.RunConfig``, ``runner.build_model``, ...).
 from mbb_suite.experiments.cell import (RunConfig, _env_id, _make_env, _sha256, build_model, cell_budget,  # noqa: F401
                                         cell_hyperparameters, cell_vm_path,

@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-from mbb_suite._io import (STOP, Interrupted, UserError, check_choice, check_int, init_worker_process,
-                           stop_on_signals, stop_reason, worker_job)
+from mbb_suite.io.checks import UserError, check_choice, check_int
+from mbb_suite.io.signals import STOP, Interrupted, init_worker_process, stop_on_signals, stop_reason, worker_job
 from mbb_suite.experiments.cell import RunConfig
 from mbb_suite.task import TaskError, _Reader, read_toml
 

@@ -23,7 +23,7 @@ Starts go in fixed chunks of ``chunk_size`` by index to a spawn process pool (on
 worker); each finished chunk is written atomically to ``<out>.parts/`` and a rerun skips finished
 chunks (resume after a kill). The final ``.npz`` is assembled atomically, then the parts are removed.
 SIGINT/SIGTERM stop the run cleanly: no new chunk starts, running ones stop at their next start,
-finished chunks are kept and :class:`~mbb_suite._io.Interrupted` is raised (``mbb-suite mpc`` exits
+finished chunks are kept and :class:`~mbb_suite.io.signals.Interrupted` is raised (``mbb-suite mpc`` exits
 130; the same command resumes). Workers exit when the parent process dies (even ``kill -9``).
 
 Dataset (``.npz``, read by :func:`mbb_suite.value.fit.mpc_dataset`), per start (``N = n``):
@@ -60,8 +60,10 @@ from pathlib import Path
 import numpy as np
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import (STOP, Interrupted, atomic_path, check_int, check_number, exit_if_orphaned,
-                           init_worker_process, stop_on_signals, stop_reason, worker_job)
+from mbb_suite.io.atomic import atomic_path
+from mbb_suite.io.checks import check_int, check_number
+from mbb_suite.io.signals import (STOP, Interrupted, exit_if_orphaned, init_worker_process, stop_on_signals,
+                                  stop_reason, worker_job)
 from mbb_suite.mpc.config import MPCConfig
 from mbb_suite.mpc.labels import GOAL_TOLERANCE, label_trajectory, state_events  # noqa: F401
 from mbb_suite.mpc.starts import _sampling_box, sample_starts, solve_starts  # noqa: F401
@@ -78,7 +80,7 @@ _WORKER: dict = {}
 
 def _init_worker(task_source: str, task_hash: str, parent_pid: int | None = None, stop_event=None) -> None:
     """Load the task in this process; in a pool worker (``parent_pid``) also stop on the parent's
-    ``stop_event`` or a signal and die with the parent (:func:`mbb_suite._io.init_worker_process`)."""
+    ``stop_event`` or a signal and die with the parent (:func:`mbb_suite.io.signals.init_worker_process`)."""
     if parent_pid is not None:
         init_worker_process(parent_pid, stop_event)
     import mbb_suite  # noqa: F401  (MUJOCO_GL, env registration)
@@ -301,7 +303,7 @@ def generate(task: "str | task_lib.Task", out: "str | Path", n: int | None = Non
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
 
-    from mbb_suite._io import progress_bar
+    from mbb_suite.io.console import progress_bar
 
     bar = progress_bar(total=n, initial=done, desc=f"mpc {task.name}", unit="traj", enabled=progress, smoothing=0.1)
     try:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.func import functional_call, grad, vmap
 
-from mbb_suite._io import atomic_path
+from mbb_suite.io.atomic import atomic_path
 
 POLICY_PREFIXES = ("mlp_extractor.policy_net.", "action_net.", "log_std")
 

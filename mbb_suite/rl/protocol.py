@@ -37,7 +37,7 @@ option              ``fair`` (default)         ``paper`` (the reference code)
 ==================  =========================  ==============================================================
 
 ``resolve(protocol, options, task)`` returns the full option dict for a task (``auto`` and
-``reference`` resolved), raising :class:`~mbb_suite._io.UserError` naming a bad option or value.
+``reference`` resolved), raising :class:`~mbb_suite.io.checks.UserError` naming a bad option or value.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ import hashlib
 import json
 import math
 
-from mbb_suite._io import UserError
+from mbb_suite.io.checks import UserError
 
 FAIR = {"normalisation": "task", "kl_stop": "none", "forced_reset": False, "vf_coef": 0.5, "vm_source": "suite",
         "policy_loss": "clip", "td3_lr": 1e-3, "td3_timeout": "terminal", "vm_clip": "none"}

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from mbb_suite import task as task_lib
-from mbb_suite._io import atomic_path
+from mbb_suite.io.atomic import atomic_path
 from mbb_suite.envs.observations import render_observations  # noqa: F401  (was defined here)
 from mbb_suite.value.mlp import MLPValue, fit_mlp
 

@@ -113,7 +113,7 @@ def add_fit_parser(subparsers) -> None:
 
 
 def _run_fit(args) -> int:
-    from mbb_suite._io import check_int, check_number
+    from mbb_suite.io.checks import check_int, check_number
 
     check_int("--n", args.n, 2)   # one sample at least is held out
     check_int("--epochs", args.epochs, 1)

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from mbb_suite._io import interactive
+from mbb_suite.io.console import interactive
 
 
 class MLPValue(nn.Module):

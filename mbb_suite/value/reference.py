@@ -339,7 +339,7 @@ def add_import_reference_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _run_import(args) -> int:
-    from mbb_suite._io import check_int
+    from mbb_suite.io.checks import check_int
 
     check_int("--n-start", args.n_start, 1)
     check_int("--seed", args.seed, 0, 2**32 - 1)

@@ -9,7 +9,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from mbb_suite import models
-from mbb_suite._io import interactive
+from mbb_suite.io.console import interactive
 from mbb_suite import task as task_lib
 from mbb_suite.vi.grid import Grid
 from mbb_suite.vi.settings import VISettings

@@ -53,7 +53,7 @@ def add_vi_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_vi(args: argparse.Namespace) -> int:
-    from mbb_suite._io import check_int, check_number
+    from mbb_suite.io.checks import check_int, check_number
 
     check_number("--gamma", args.gamma, 0.0, 1.0, low_open=True)
     check_int("--max-sweeps", getattr(args, "max_sweeps", None), 1, optional=True)

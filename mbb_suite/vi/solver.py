@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from mbb_suite._io import interactive, progress_bar
+from mbb_suite.io.console import interactive, progress_bar
 from mbb_suite import task as task_lib
 from mbb_suite.vi import _kernels
 from mbb_suite.vi.artifact import FORMAT_VERSION, VIResult, _check

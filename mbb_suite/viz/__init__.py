@@ -1,7 +1,8 @@
 """Visualisation of episodes of the suite.
 
 :mod:`mbb_suite.viz.rerun` records episodes of a task into a Rerun ``.rrd`` file (``rerun FILE`` opens
-it); it imports ``rerun-sdk`` lazily, so ``import mbb_suite.viz`` stays cheap.
+it); it imports ``rerun-sdk`` lazily, so ``import mbb_suite.viz`` stays cheap. :mod:`mbb_suite.viz.training`
+re-renders training runs with their values, and :mod:`mbb_suite.viz.replay` is the ``replay`` command over both.
 """
 
 from __future__ import annotations

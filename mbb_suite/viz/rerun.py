@@ -53,9 +53,7 @@ settings to ``~/.config/rerun/analytics.json`` (and pending events under ``~/.lo
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 import uuid
 from pathlib import Path
 from typing import Any, Sequence
@@ -73,7 +71,7 @@ from mbb_suite.experiments.episodes import EpisodeRecord, Policy, run_episode
 
 __all__ = [
     "EpisodeRecord", "Policy", "TIMELINE", "poses", "run_episode",
-    "write_recording", "record_episodes", "add_replay_parser", "run_replay",
+    "write_recording", "record_episodes",
 ]
 
 TIMELINE = "step"
@@ -390,74 +388,3 @@ def record_episodes(task: "str | os.PathLike | task_lib.Task", policy: "str | Po
         "steps": steps, "total_steps": sum(steps), "frames": sum(steps) + len(records),
         "events": [ep.outcome for ep in records], "returns": [ep.total_reward for ep in records],
     }
-
-
-# --- command line -------------------------------------------------------------------------------------
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def add_replay_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``replay`` to an ``argparse`` sub-parser set; it dispatches through ``args.func = run_replay``."""
-    parser = subparsers.add_parser(
-        "replay", help="record episodes of a task into a Rerun .rrd file",
-        description="Run episodes of a task with a policy and write them to a Rerun .rrd file "
-                    "(open it with `rerun FILE`).")
-    parser.add_argument("--task", help=f"task name ({', '.join(task_lib.available())}) or path to a task .toml")
-    parser.add_argument("--run", help="a training run folder (results/<task>/<cell>/seed<k>): re-render its trained "
-                                      "policy with V^M, V^pi and advantages (default out: RUN/replay_final.rrd)")
-    parser.add_argument("--policy", default="random",
-                        help="random | vi-greedy | mpc (its plan is drawn) | path to a model.zip or run dir")
-    parser.add_argument("--episodes", type=_positive_int, default=1, help="number of episodes (default: 1)")
-    parser.add_argument("--seed", type=int, default=0, help="episode k resets with seed + k (default: 0)")
-    parser.add_argument("--out", default=None, help="output .rrd file (default: runs/<task>.rrd)")
-    parser.set_defaults(func=run_replay)
-    return parser
-
-
-def run_replay(args: argparse.Namespace) -> int:
-    if (args.task is None) == (args.run is None):
-        print("error: give exactly one of --task (with --policy) or --run")
-        return 2
-    if args.run is not None:
-        from mbb_suite.viz.training import replay_run
-
-        summary = replay_run(args.run, args.episodes, args.seed, args.out)
-        for k, (event, steps, ret) in enumerate(zip(summary["events"], summary["steps"], summary["returns"])):
-            print(f"episode {k} (seed {args.seed + k}): {event} after {steps} steps, return {ret:g}")
-        print(f"wrote {summary['path']} ({summary['model']}; series: {', '.join(summary['series'])})")
-        print(f"open it with: rerun {summary['path']}")
-        return 0
-    try:
-        task = task_lib.load(args.task)
-    except task_lib.TaskError as exc:
-        print(f"error: {exc}")
-        return 2
-    out = Path(args.out) if args.out is not None else Path("runs") / f"{task.name}.rrd"
-    summary = record_episodes(task, args.policy, args.episodes, out, seed=args.seed)
-    for k in range(summary["episodes"]):
-        print(f"episode {k} (seed {summary['seeds'][k]}): {summary['events'][k]} after {summary['steps'][k]} steps, "
-              f"return {summary['returns'][k]:g}")
-    print(f"wrote {summary['path']} ({summary['total_steps']} steps, {summary['frames']} frames)")
-    print(f"open it with: rerun {summary['path']}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Stand-alone entry point: ``python -m mbb_suite.viz.rerun --task car ...``."""
-    parser = argparse.ArgumentParser(prog="mbb-suite")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_replay_parser(sub)
-    args = parser.parse_args(["replay", *(argv if argv is not None else sys.argv[1:])])
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

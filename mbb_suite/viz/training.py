@@ -22,8 +22,9 @@ import numpy as np
 import torch
 
 from mbb_suite import envs, task as task_lib
-from mbb_suite._io import atomic_path
-from mbb_suite.viz.rerun import EpisodeRecord, run_episode, write_recording
+from mbb_suite.io.atomic import atomic_path
+from mbb_suite.experiments.episodes import EpisodeRecord, run_episode
+from mbb_suite.viz.rerun import write_recording
 
 _ARRAYS = ("states", "ray_origins", "ray_directions", "ray_distances", "actions", "rewards")
 

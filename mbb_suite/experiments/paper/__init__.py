@@ -89,7 +89,7 @@ def add_figure_parser(subparsers) -> None:
 
 
 def _run_figure(args) -> int:
-    from mbb_suite._io import UserError, check_int
+    from mbb_suite.io.checks import UserError, check_int
 
     check_int("--workers", args.workers, 1, optional=True)
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else ()

@@ -33,7 +33,7 @@ class Budget:
                                  # (a dict or (key, value) pairs; kept sorted)
 
     def __post_init__(self) -> None:
-        from mbb_suite._io import check_choice, check_int
+        from mbb_suite.io.checks import check_choice, check_int
         from mbb_suite.rl.protocol import PROTOCOLS, check
 
         check_int("--timesteps", self.timesteps, 1, optional=True)
@@ -121,7 +121,7 @@ def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = N
         known = sorted({_task_name(t) for _, s in files for t in s.tasks})
         unknown = [t for t in budget.tasks if t not in known]
         if unknown:
-            from mbb_suite._io import UserError
+            from mbb_suite.io.checks import UserError
 
             raise UserError(f"--tasks {','.join(unknown)}: {name} trains only {', '.join(known)}")
     sweeps = []
@@ -148,7 +148,7 @@ def _cell_dir(sweep, task: str, algo: str, variant: str, lam: float) -> Path:
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> Path:
-    from mbb_suite._io import atomic_path
+    from mbb_suite.io.atomic import atomic_path
 
     with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fields)
@@ -188,7 +188,7 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
     """Title the figure with its budget; write NAME.png, NAME.csv and NAME.json (``--tasks``: NAME_TASKS.*,
     e.g. ``fig4_quadrotor.png``, so that drawing some panels does not overwrite the whole figure; ``--option``:
     NAME[_TASKS]_KEY-VALUE.*, e.g. ``fig4_car_forced_reset-fresh.png``, beside the protocol's own figure)."""
-    from mbb_suite._io import write_text
+    from mbb_suite.io.atomic import write_text
     from mbb_suite.experiments.figures import save_figure, wrap_title
 
     target, name = name, budget.stem(name)

@@ -116,7 +116,7 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
 
 def check_snapshot_budget(budget: Budget) -> None:
     """Refuse, before any training, a budget whose fig3 runs stop before fig3's last snapshot iteration."""
-    from mbb_suite._io import UserError
+    from mbb_suite.io.checks import UserError
     from mbb_suite.experiments.sweep import load_sweep
 
     (path,) = _sweeps("fig3")

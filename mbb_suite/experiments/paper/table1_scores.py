@@ -84,7 +84,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
 
 
 def _markdown_table(path: Path, rows: list[dict], budget: Budget) -> None:
-    from mbb_suite._io import write_text
+    from mbb_suite.io.atomic import write_text
 
     def ci(r, key):
         return f"{r[key]:.2f} [{r[key + '_low']:.2f}, {r[key + '_high']:.2f}]"
