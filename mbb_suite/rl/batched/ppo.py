@@ -58,7 +58,8 @@ def _constant(value, name: str) -> float:
 
 
 class BatchedPPO(SB3Bridge):
-    """N PPO/MBB-PPO learners of one arm, trained in lockstep (``docs``: the package docstring).
+    """N PPO/MBB-PPO learners of one arm, trained in lockstep (the algorithm, and what is supported: the
+    package docstring, :mod:`mbb_suite.rl.batched`).
 
     ``envs[k]`` is learner k's ``gym.Env`` (as the SB3 path builds it, e.g. monitored), reset with
     ``seed=seeds[k]`` before its first step. The keyword arguments are :class:`mbb_suite.rl.ppo.MBBPPO`'s
