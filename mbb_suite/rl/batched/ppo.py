@@ -459,7 +459,9 @@ class BatchedPPO(SB3Bridge):
 
     def learn(self, total_timesteps: int, callback: "Callable[[BatchedPPO], bool | None] | None" = None) -> "BatchedPPO":
         """Iterate until every learner has taken ``total_timesteps`` env steps (in all, counted from the
-        start, whole rollouts as SB3's ``learn``); ``callback(self)`` after each iteration, False stops."""
+        start, whole rollouts as SB3's ``learn``); ``callback(self)`` after each iteration, False stops.
+        A later call goes on where the last one stopped (no fresh reset; under ``forced_reset`` its first
+        rollout starts with the forced reset, which SB3's ``MBBPPO.learn`` skips at the start of a call)."""
         while self.num_timesteps < total_timesteps:
             self.iterate()
             if callback is not None and callback(self) is False:
