@@ -11,7 +11,6 @@ import pytest
 from mbb_suite import cli
 from mbb_suite.io.checks import UserError
 from mbb_suite.experiments import ablations
-from mbb_suite.experiments import cell as cell_lib
 from mbb_suite.experiments import ledger as ledger_lib
 from mbb_suite.paths import data_dir
 from mbb_suite.task import TaskError
@@ -55,16 +54,16 @@ def test_the_shipped_study_reads_and_shares_cells(tmp_path):
     table = ablations.cells(study, tmp_path)
     assert all(len(cfgs) == 5 for per in table.values() for cfgs in per.values())
     # the baseline of "- the reference's V^M" is the full item's baseline: one cell, trained once
-    assert table["C-vm"]["baseline"][0].run_dir() == table["Cfull"]["baseline"][0].run_dir()
-    assert table["C-vm"]["vi-fixed"][0].run_dir() != table["Cfull"]["vi-fixed"][0].run_dir()
+    assert table["C-vm"]["baseline"][0].run_dir == table["Cfull"]["baseline"][0].run_dir
+    assert table["C-vm"]["vi-fixed"][0].run_dir != table["Cfull"]["vi-fixed"][0].run_dir
     # clamping V^M changes the MBB arm only: Qv1-steps-clip trains its MPC-fixed arm, not its baseline
-    assert table["Qv1-steps-clip"]["baseline"][0].run_dir() == table["Qv1-steps"]["baseline"][0].run_dir()
-    assert table["Qv1-steps-clip"]["mpc-fixed"][0].run_dir() != table["Qv1-steps"]["mpc-fixed"][0].run_dir()
-    assert table["T1"]["baseline"][0].timesteps == 102400 and table["C1"]["baseline"][0].timesteps == 300000
+    assert table["Qv1-steps-clip"]["baseline"][0].run_dir == table["Qv1-steps"]["baseline"][0].run_dir
+    assert table["Qv1-steps-clip"]["mpc-fixed"][0].run_dir != table["Qv1-steps"]["mpc-fixed"][0].run_dir
+    assert table["T1"]["baseline"][0].total_timesteps == 102400 and table["C1"]["baseline"][0].total_timesteps == 300000
     # the A2C items differ only in hyper-parameter overrides (gamma): each has its own folder
     a2c, a2c_08 = table["T-a2c"]["vi-fixed"][0], table["T-a2c-0.8"]["vi-fixed"][0]
-    assert a2c.overrides["gamma"] == 0.99 and a2c_08.overrides["gamma"] == 0.8
-    assert a2c.run_dir() != a2c_08.run_dir() and "item-T-a2c" in str(a2c.run_dir())
+    assert a2c.hyperparameters["gamma"] == 0.99 and a2c_08.hyperparameters["gamma"] == 0.8
+    assert a2c.run_dir != a2c_08.run_dir and "item-T-a2c" in str(a2c.run_dir)
 
 
 def test_an_item_can_bring_its_own_vm(tmp_path):
@@ -78,11 +77,11 @@ def test_an_item_can_bring_its_own_vm(tmp_path):
     assert study.item("C").vm == str(tmp_path / "own.pt") and study.item("S").vm is None
     table = ablations.cells(study, tmp_path / "results")
     own, start = table["C"]["vi-fixed"][0], table["S"]["vi-fixed"][0]
-    assert own.vm == str(tmp_path / "own.pt") and start.vm is None and table["C"]["baseline"][0].vm is None
-    assert own.run_dir() != start.run_dir() and "item-C" in str(own.run_dir())
-    assert table["C"]["baseline"][0].run_dir() == table["S"]["baseline"][0].run_dir()
-    assert cell_lib.cell_vm_path(own, own.load_task(), 0.998) == str(tmp_path / "own.pt")
-    assert cell_lib.cell_identity(own) == cell_lib.cell_identity(start)   # the same bytes: the same training
+    assert own.run.vm == str(tmp_path / "own.pt") and start.run.vm is None and table["C"]["baseline"][0].run.vm is None
+    assert own.run_dir != start.run_dir and "item-C" in str(own.run_dir)
+    assert table["C"]["baseline"][0].run_dir == table["S"]["baseline"][0].run_dir
+    assert own.vm_path == str(tmp_path / "own.pt") and own.vm_found_by == "--vm"
+    assert own.identity == start.identity   # the same bytes: the same training
 
     path.write_text(SMALL + own_item.replace("own.pt", "missing.pt"))
     with pytest.raises(TaskError, match=r"vm.*no such V\^M artifact"):
@@ -121,18 +120,13 @@ def test_iqm_and_bootstrap():
     assert all(math.isnan(v) for v in ablations.bootstrap_ci(np.array([0.5]), rng))
 
 
-def _fake_config(cfg) -> dict:
-    """The identity fields of the config.json that ``runner.train`` writes for ``cfg``."""
-    task = cfg.load_task()
-    hyper = cell_lib.cell_hyperparameters(cfg, task)
-    vm = cell_lib.cell_vm_path(cfg, task, hyper["gamma"])
-    return {"run": {"algo": cfg.algo, "variant": cfg.variant}, "task_hash": task.hash, "total_timesteps": int(cfg.timesteps), "hyperparameters": hyper,
-            "protocol": {"resolved": cell_lib.protocol_options(cfg, task)},
-            "vm": {"path": vm, "sha256": cell_lib._sha256(vm)} if vm else None}
+def _fake_config(spec) -> dict:
+    """The config.json that ``runner.train`` writes for ``spec`` (less the versions)."""
+    return spec.to_config()
 
 
 def _fake_cell(cfg, success, config=False):
-    run_dir = cfg.run_dir()
+    run_dir = cfg.run_dir
     run_dir.mkdir(parents=True)
     if config:
         (run_dir / "config.json").write_text(json.dumps(_fake_config(cfg), default=str))
@@ -195,7 +189,7 @@ def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
     # every finished seed is in the ledger under its run's recorded identity; without the cells the
     # report gives the same table from it (the identities of real config.json files match)
     ledger = ablations.read_ledger(tmp_path / "figures" / "ablations_quick_seeds.csv")
-    unique = {str(c.run_dir()) for per in ablations.cells(study, tmp_path, quick=True).values()
+    unique = {str(c.run_dir) for per in ablations.cells(study, tmp_path, quick=True).values()
               for cfgs in per.values() for c in cfgs}
     assert len(ledger) == len(unique)
     shutil.rmtree(tmp_path / "ablations" / "quick")
@@ -248,8 +242,8 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
 
     # the cells of S and of A's MBB arm are lost: the report reads them from the ledger, unchanged
     for cells in (table["S"]["baseline"], table["S"]["vi-fixed"], table["A"]["vi-fixed"]):
-        shutil.rmtree(cells[0].run_dir().parent)                 # the cell's folder, every seed
-    assert not table["A"]["vi-fixed"][0].run_dir().exists() and table["A"]["baseline"][0].run_dir().exists()
+        shutil.rmtree(cells[0].run_dir.parent)                 # the cell's folder, every seed
+    assert not table["A"]["vi-fixed"][0].run_dir.exists() and table["A"]["baseline"][0].run_dir.exists()
     again = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
     _same_table(first, again)
     assert again[("S", "baseline")]["archived"] == 5 and again[("A", "vi-fixed")]["archived"] == 5
@@ -303,8 +297,8 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
 
     # S's cells are lost and in no ledger: its rows come from the earlier table, and A (on disk) is still
     # compared with it
-    shutil.rmtree(table["S"]["baseline"][0].run_dir().parent)
-    shutil.rmtree(table["S"]["vi-fixed"][0].run_dir().parent)
+    shutil.rmtree(table["S"]["baseline"][0].run_dir.parent)
+    shutil.rmtree(table["S"]["vi-fixed"][0].run_dir.parent)
     assert {r["item"] for r in ablations.report(study, results)} == {"A"}
     again = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
     _same_table(first, again, digits=4)
@@ -316,12 +310,12 @@ def test_an_earlier_table_stands_in_for_items_with_no_seed(tmp_path, capsys):
         assert [(r["source"], r["archived"]) for r in csv.DictReader(fh)] == [("table", "0")] * 2 + [("cells", "0")] * 2
 
     # an item with seeds of its own in both arms never takes the table's rows, even fewer of them
-    shutil.rmtree(table["A"]["vi-fixed"][4].run_dir())
+    shutil.rmtree(table["A"]["vi-fixed"][4].run_dir)
     partial = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
     assert partial[("A", "vi-fixed")]["seeds"] == 4 and partial[("A", "vi-fixed")]["archived"] == 0
     # but with one arm that has none (its baseline retrained, its MBB arm not yet) both rows are the table's
-    shutil.rmtree(table["A"]["vi-fixed"][0].run_dir().parent)
-    assert len(table["A"]["baseline"]) == 5 and all((c.run_dir() / "DONE").exists() for c in table["A"]["baseline"])
+    shutil.rmtree(table["A"]["vi-fixed"][0].run_dir.parent)
+    assert len(table["A"]["baseline"]) == 5 and all((c.run_dir / "DONE").exists() for c in table["A"]["baseline"])
     one_arm = {(r["item"], r["arm"]): r for r in ablations.report(study, results, tables=[earlier])}
     assert {one_arm[("A", v)]["source"] for v in ("baseline", "vi-fixed")} == {"table"}
     _same_table({k: v for k, v in first.items() if k[0] == "A"}, {k: v for k, v in one_arm.items() if k[0] == "A"},

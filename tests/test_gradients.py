@@ -6,7 +6,7 @@ import torch
 
 import mbb_suite  # noqa: F401
 from mbb_suite import task as task_lib
-from mbb_suite.experiments.runner import RunConfig, _make_env, build_model
+from mbb_suite.experiments.runner import RunConfig, build_model, make_env, resolve
 from mbb_suite.rl.gradients import (covariance_spectral_norm, minibatch_gradients, per_sample_gradients,
                                     policy_parameters)
 
@@ -15,9 +15,8 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def batch():
-    task = task_lib.load("trap_goal")
-    model = build_model(RunConfig(task="trap_goal", overrides={"n_steps": 128, "n_epochs": 1}), task,
-                        _make_env(task, 0))
+    spec = resolve(RunConfig(task="trap_goal", overrides={"n_steps": 128, "n_epochs": 1}))
+    model = build_model(spec, make_env(spec))
     model.learn(256)   # a trained (non-initial) policy
     buf = model.rollout_buffer
     return model, buf.observations.reshape(128, -1), buf.actions.reshape(128, -1), buf.advantages.reshape(-1)

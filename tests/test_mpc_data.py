@@ -1,4 +1,4 @@
-"""The MPC value dataset (``mbb-suite mpc``, paper_spec §5.2): labels, free-space starts, the
+"""The MPC value dataset (``mbb-suite mpc``, docs/methods.md): labels, free-space starts, the
 process-pool generator (shapes, rendered rays, recorded failures) and resume after an interruption."""
 
 import json

@@ -20,8 +20,8 @@ SMALL = {"n_steps": 128, "batch_size": 64}
 def _model(variant="baseline", proto="fair", options=None, task="car", algo="ppo", overrides=SMALL, seed=0):
     cfg = RunConfig(task=task, algo=algo, variant=variant, lam=0.95, seed=seed, protocol=proto,
                     protocol_options=options or {}, overrides=dict(overrides))
-    t = cfg.load_task()
-    return runner.build_model(cfg, t, runner._make_env(t, seed)), cfg, t
+    spec = runner.resolve(cfg)
+    return runner.build_model(spec, runner.make_env(spec)), cfg, spec.task
 
 
 def _steps_counter(model):
@@ -55,17 +55,17 @@ def test_protocols_resolve_per_task_and_refuse_bad_options():
 
 
 def test_cell_names_carry_the_protocol():
-    assert RunConfig(task="car", lam=0.95).cell == "ppo-baseline-lam0.95"
-    assert RunConfig(task="car", lam=0.95, protocol="paper").cell == "ppo-baseline-lam0.95-paper"
-    a = RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "none"}).cell
-    b = RunConfig(task="car", protocol="paper", protocol_options={"forced_reset": False}).cell
+    assert RunConfig(task="car", lam=0.95).resolve().cell == "ppo-baseline-lam0.95"
+    assert RunConfig(task="car", lam=0.95, protocol="paper").resolve().cell == "ppo-baseline-lam0.95-paper"
+    a = RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "none"}).resolve().cell
+    b = RunConfig(task="car", protocol="paper", protocol_options={"forced_reset": False}).resolve().cell
     assert a.startswith("ppo-baseline-lam1-paper-o") and a != b
     # options that cannot change an arm do not split its cells: the baseline has no V^M, a frozen V^M
     # no value loss, and an option at the protocol's own value is no change
-    assert RunConfig(task="car", protocol_options={"vm_source": "reference"}).cell == "ppo-baseline-lam1"
-    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vf_coef": 1.0}).cell == "ppo-vi-fixed-lam1"
-    assert RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "auto"}).cell == "ppo-baseline-lam1-paper"
-    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vm_source": "reference"}).cell.startswith(
+    assert RunConfig(task="car", protocol_options={"vm_source": "reference"}).resolve().cell == "ppo-baseline-lam1"
+    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vf_coef": 1.0}).resolve().cell == "ppo-vi-fixed-lam1"
+    assert RunConfig(task="car", protocol="paper", protocol_options={"kl_stop": "auto"}).resolve().cell == "ppo-baseline-lam1-paper"
+    assert RunConfig(task="car", variant="vi-fixed", protocol_options={"vm_source": "reference"}).resolve().cell.startswith(
         "ppo-vi-fixed-lam1-fair-o")
 
 
@@ -224,8 +224,8 @@ def test_vf_coef_and_td3_settings_follow_the_protocol():
 def test_td3_step_limit_as_truncation_is_bootstrapped(timeout):
     cfg = RunConfig(task="car", task_set=("timing.max_steps=5",), algo="td3", protocol_options={"td3_timeout": timeout},
                     overrides={"learning_starts": 10_000, "buffer_size": 1000})
-    t = cfg.load_task()
-    model = runner.build_model(cfg, t, runner._make_env(t, 0, timeout))
+    spec = runner.resolve(cfg)
+    model = runner.build_model(spec, runner.make_env(spec))
     model.learn(60)
     buffer = model.replay_buffer
     timeouts, dones = buffer.timeouts[:buffer.pos, 0], buffer.dones[:buffer.pos, 0]
@@ -276,7 +276,7 @@ def test_vm_source_picks_the_reference_v_m_where_one_was_recovered():
 
     def vm(task, variant="vi-fixed", algo="ppo", proto="paper", options=None):
         cfg = RunConfig(task=task, algo=algo, variant=variant, protocol=proto, protocol_options=options or {})
-        return Path(runner.cell_vm_path(cfg, cfg.load_task(), 0.998 if algo == "ppo" else 0.99)).name
+        return Path(runner.resolve(cfg).vm_path).name
 
     assert vm("car") == "vm_vi_car_reference.pt"                     # PPO: the network the paper's runs loaded
     assert vm("car", algo="td3") == "vi_car_reference.npz"           # TD3: the raw grid, as the reference's TD3
@@ -316,17 +316,17 @@ def test_vm_clip_clamps_v_m_to_the_returns_the_task_allows():
 
 
 def test_vm_clip_splits_only_mbb_cells_and_leaves_earlier_identities():
-    from mbb_suite.experiments import cell
+    from mbb_suite.experiments import spec as spec_lib
 
-    assert RunConfig(task="quadrotor", protocol_options={"vm_clip": "returns"}).cell == "ppo-baseline-lam1"
-    assert RunConfig(task="quadrotor", variant="mpc-fixed", protocol_options={"vm_clip": "returns"}).cell.startswith(
+    assert RunConfig(task="quadrotor", protocol_options={"vm_clip": "returns"}).resolve().cell == "ppo-baseline-lam1"
+    assert RunConfig(task="quadrotor", variant="mpc-fixed", protocol_options={"vm_clip": "returns"}).resolve().cell.startswith(
         "ppo-mpc-fixed-lam1-fair-o")
     resolved = protocol.resolve("fair", {}, task_lib.load("car"))
     before = {k: v for k, v in resolved.items() if k != "vm_clip"}   # a run recorded before the option existed
     args = ("h", "v", 1000, {"gamma": 0.998})
-    assert cell._identity_digest(*args, resolved, "ppo", "vi-fixed") == cell._identity_digest(*args, before, "ppo", "vi-fixed")
-    assert cell._identity_digest(*args, {**resolved, "vm_clip": "returns"}, "ppo", "vi-fixed") != \
-        cell._identity_digest(*args, resolved, "ppo", "vi-fixed")
+    assert spec_lib.identity_digest(*args, resolved, "ppo", "vi-fixed") == spec_lib.identity_digest(*args, before, "ppo", "vi-fixed")
+    assert spec_lib.identity_digest(*args, {**resolved, "vm_clip": "returns"}, "ppo", "vi-fixed") != \
+        spec_lib.identity_digest(*args, resolved, "ppo", "vi-fixed")
 
 
 def test_vm_clip_clamps_td3s_v_m_target():

@@ -2,6 +2,7 @@
 resume checks, checkpoint fallback, progress lines and nothing written outside the output folders."""
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -321,10 +322,12 @@ def test_a_locked_cell_is_refused_naming_the_holder_and_a_stale_lock_taken_over(
 
 
 def test_resume_refuses_a_changed_task_or_vm(tmp_path, monkeypatch):
-    task = tmp_path / "car.toml"
-    task.write_text((ROOT / "tasks" / "car.toml").read_text())
+    # a task of its own name: its folder stays when its content changes (a file that keeps the registered
+    # name "car" with other content trains into car-<hash>/ instead: test_provenance)
+    task = tmp_path / "mycar.toml"
+    task.write_text((ROOT / "tasks" / "car.toml").read_text().replace('name = "car"', 'name = "mycar"'))
     vm = tmp_path / "vm.pt"
-    vm.write_bytes(runner.default_vm_path(runner.task_lib.load("car"), "vi-fixed").read_bytes())
+    vm.write_bytes(Path(runner.resolve(runner.RunConfig(task="car", variant="vi-fixed")).vm_path).read_bytes())
     cfg = _cfg(tmp_path, task=str(task), variant="vi-fixed", vm=str(vm))
     original = _kill_after(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
@@ -339,7 +342,7 @@ def test_resume_refuses_a_changed_task_or_vm(tmp_path, monkeypatch):
     task.write_text(task.read_text().replace("max_steps = 299", "max_steps = 300"))
 
     vm.write_bytes(vm.read_bytes() + b"\0")
-    with pytest.raises(UserError, match=f"V\\^M artifact changed.*{old['vm']['sha256']}.*{runner._sha256(vm)}"):
+    with pytest.raises(UserError, match=f"V\\^M artifact changed.*{old['vm']['sha256']}.*{hashlib.sha256(vm.read_bytes()).hexdigest()}"):
         runner.train(cfg)
     assert json.loads((cfg.run_dir() / "config.json").read_text())["task_hash"] == old["task_hash"]
 

@@ -138,12 +138,12 @@ def test_an_n_timesteps_override_is_the_budget_everywhere(tmp_path):
     from mbb_suite.experiments import cell
 
     cfg = _cfg(tmp_path, timesteps=None, overrides={**QUICK, "n_timesteps": 512})
-    assert cell.cell_budget(cfg) == 512
+    assert cell.resolve(cfg).total_timesteps == 512
     run_dir = runner.train(cfg)
     config = json.loads((run_dir / "config.json").read_text())
     assert config["total_timesteps"] == 512 and int((run_dir / "DONE").read_text()) == 512
     assert [int(r["timesteps"]) for r in _rows(run_dir)][-1] == 512
-    assert cell.recorded_identity(run_dir) == cell.cell_identity(cfg)
+    assert cell.recorded_identity(run_dir) == cell.resolve(cfg).identity
     runner.train(cfg)   # the same budget: skipped, not refused
     with pytest.raises(ValueError, match="holds a run with 512 steps"):
         runner.train(_cfg(tmp_path, timesteps=None, overrides={**QUICK, "n_timesteps": 1024}))
@@ -176,14 +176,18 @@ def test_td3_cell_stopped_by_a_signal_resumes_where_it_stopped(tmp_path, monkeyp
 def test_a_finished_cell_whose_task_changed_is_kept_with_a_note(tmp_path, capsys):
     from pathlib import Path
 
-    task = tmp_path / "car.toml"
-    task.write_text((Path(__file__).resolve().parents[1] / "tasks" / "car.toml").read_text())
+    # a task of its own name keeps its folder when its content changes (with the registered name "car"
+    # another content is another cell, car-<hash>/: test_provenance)
+    task = tmp_path / "mycar.toml"
+    task.write_text((Path(__file__).resolve().parents[1] / "tasks" / "car.toml").read_text()
+                    .replace('name = "car"', 'name = "mycar"'))
     cfg = _cfg(tmp_path, task=str(task), timesteps=256, out=str(tmp_path / "results"))
     run_dir = runner.train(cfg)
     task.write_text(task.read_text().replace("max_steps = 300", "max_steps = 299"))
     runner.train(cfg)
     out = capsys.readouterr().out
-    assert "finished earlier, skipped (note: trained with task_hash" in out and "delete" in out
+    assert "finished earlier, skipped: reused that cell" in out and "(note: trained with task_hash" in out
+    assert "delete" in out
     assert (run_dir / "DONE").exists()
 
 

@@ -51,7 +51,7 @@ def test_sweep_cells_cover_the_product(tmp_path):
     text = SWEEP.replace('algos = ["ppo"]', 'algos = ["ppo", "td3"]').replace("lams = [1.0]", "lams = [1.0, 0.95]")
     text = text.replace('variants = ["baseline", "vi-fixed"]', 'variants = ["baseline", "vi-update"]')
     cells = load_sweep(_write(tmp_path, text)).cells()
-    names = sorted(c.cell for c in cells)
+    names = sorted(c.resolve().cell for c in cells)
     assert names == ["ppo-baseline-lam0.95", "ppo-baseline-lam1", "ppo-vi-update-lam0.95", "ppo-vi-update-lam1",
                      "td3-baseline-lam-"]
 
@@ -121,7 +121,7 @@ def test_a_sweep_selects_a_protocol_and_flips_one_option(tmp_path):
 
     flipped = cells('protocol = "paper"\nprotocol_options = { kl_stop = "none" }')
     assert all(c.protocol == "paper" and c.protocol_options == {"kl_stop": "none"} for c in flipped)
-    assert all(c.cell.startswith(("ppo-baseline-lam1-paper-o", "ppo-vi-fixed-lam1-paper-o")) for c in flipped)
-    assert {c.cell for c in cells('protocol = "paper"')} == {"ppo-baseline-lam1-paper", "ppo-vi-fixed-lam1-paper"}
+    assert all(c.resolve().cell.startswith(("ppo-baseline-lam1-paper-o", "ppo-vi-fixed-lam1-paper-o")) for c in flipped)
+    assert {c.resolve().cell for c in cells('protocol = "paper"')} == {"ppo-baseline-lam1-paper", "ppo-vi-fixed-lam1-paper"}
     with pytest.raises((UserError, TaskError), match="kl_stp"):
         cells("protocol_options = { kl_stp = 1 }")

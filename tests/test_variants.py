@@ -17,15 +17,15 @@ QUICK = {"n_steps": 256, "batch_size": 64, "n_epochs": 1}
 def test_initial_policy_std_is_the_task_files_in_physical_units():
     for name in ("car", "quadrotor", "trap_goal", "car_v0", "quadrotor_v0"):
         task = task_lib.load(name)
-        cfg = runner.RunConfig(task=name, overrides=QUICK)
-        model = runner.build_model(cfg, task, envs.make(task))
+        spec = runner.resolve(runner.RunConfig(task=name, overrides=QUICK))
+        model = runner.build_model(spec, envs.make(task))
         box_std = torch.exp(model.policy.log_std).detach().numpy()
         np.testing.assert_allclose(box_std * 0.5 * (task.action_high - task.action_low), task.action_init_std,
                                    rtol=1e-6, err_msg=name)
     # an overridden range keeps the physical spread
     wide = task_lib.load("quadrotor", ["action.low=[5, 5]", "action.high=[11, 11]", "action.init_std=[0.5, 0.3]"])
-    model = runner.build_model(runner.RunConfig(task="quadrotor", task_set=wide.overrides, overrides=QUICK), wide,
-                               envs.make(wide))
+    model = runner.build_model(runner.resolve(runner.RunConfig(task="quadrotor", task_set=wide.overrides,
+                                                               overrides=QUICK)), envs.make(wide))
     np.testing.assert_allclose(torch.exp(model.policy.log_std).detach().numpy() * 3.0, [0.5, 0.3], rtol=1e-6)
 
 
@@ -42,17 +42,17 @@ def test_a_run_of_a_variant_records_its_resolved_task(tmp_path):
 
 
 def test_default_vm_is_found_by_value_hash():
-    car = runner.default_vm_path(task_lib.load("car"), "vi-fixed")
+    car = value.default_artifact(task_lib.load("car"), "vi")
     assert car == data_dir("baselines") / "vm_vi_car.pt"
-    assert runner.default_vm_path(task_lib.load("car_v0"), "vi-fixed") == car        # same V^M task
-    assert runner.default_vm_path(task_lib.load("car", ["robot.response_time=0.02"]), "vi-fixed") == car
-    td3 = runner.default_vm_path(task_lib.load("car"), "vi-fixed", gamma=0.99)
+    assert value.default_artifact(task_lib.load("car_v0"), "vi") == car        # same V^M task
+    assert value.default_artifact(task_lib.load("car", ["robot.response_time=0.02"]), "vi") == car
+    td3 = value.default_artifact(task_lib.load("car"), "vi", gamma=0.99)
     assert td3.name == "vm_vi_car_gamma0.99.pt"
-    q0 = runner.default_vm_path(task_lib.load("quadrotor_v0"), "mpc-fixed")
+    q0 = value.default_artifact(task_lib.load("quadrotor_v0"), "mpc")
     assert q0.name == "vm_mpc_quadrotor_v0.pt"
     changed = task_lib.load("car", ["goal.radius=0.8"])      # no shipped V^M: the name's file refuses it
     with pytest.raises(ValueError, match="'value_hash'"):
-        value.load(runner.default_vm_path(changed, "vi-fixed"), task=changed)
+        value.load(value.default_artifact(changed, "vi"), task=changed)
 
 
 def test_set_reaches_every_task_command(tmp_path, capsys):
@@ -79,7 +79,7 @@ def test_sweep_files_list_task_variants(tmp_path):
                     'variants = ["baseline"]\nseeds = [0]\ntimesteps = 256\n')
     cells = load_sweep(path).cells(out=str(tmp_path))
     assert [c.task_set for c in cells] == [(), ("timing.max_steps=50",)]
-    assert cells[0].run_dir() != cells[1].run_dir() and cells[1].load_task().max_steps == 50
+    assert cells[0].run_dir() != cells[1].run_dir() and cells[1].resolve().task.max_steps == 50
     path.write_text('name = "v"\ntasks = [{task = "car", set = ["timing.max_steps"]}]\nalgos = ["ppo"]\n'
                     'variants = ["baseline"]\nseeds = [0]\n')
     with pytest.raises(task_lib.TaskError, match=r"'tasks\[0\]\.set'.*key=value"):

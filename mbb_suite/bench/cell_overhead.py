@@ -103,9 +103,9 @@ def _cell_run(cfg, bare: bool, timers: _Timers) -> dict[str, Any]:
     timers.reset()
     c0, t0 = time.process_time(), time.perf_counter()
     if bare:
-        task = cfg.load_task()
-        env = runner._make_env(task, cfg.seed)
-        model = runner.build_model(dataclasses.replace(cfg, ghost_critic=False), task, env)
+        spec = runner.resolve(dataclasses.replace(cfg, ghost_critic=False))
+        env = runner.make_env(spec)
+        model = runner.build_model(spec, env)
         model.set_logger(runner._quiet_logger())     # as the cell (SB3's default makes a $TMPDIR folder)
         model.learn(total_timesteps=cfg.timesteps)
         steps = model.num_timesteps
@@ -212,7 +212,7 @@ def _bench_cell_overhead(opts: Options) -> dict:
 
         # warm-up (imports, first MuJoCo compile, V^M load, first evaluate/save) outside the timings
         t0 = time.perf_counter()
-        n_steps = int(runner.hyperparameters("ppo", runner._env_id(runner.task_lib.load("car")))["n_steps"])
+        n_steps = int(runner.resolve(runner.RunConfig(task="car")).hyperparameters["n_steps"])
         for variant, lam in CELL_VARIANTS:
             warm = runner.RunConfig(task="car", variant=variant, lam=lam, seed=opts.seed, timesteps=n_steps,
                                     out=os.path.join(tmp.name, "warmup"), eval_every=n_steps, eval_episodes=1,

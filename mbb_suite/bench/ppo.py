@@ -46,7 +46,7 @@ def _bench_ppo(opts: Options) -> dict:
     try:
         task = task_lib.load("car")
         env_id = envs.ENV_IDS["car"]
-        hyper = runner.hyperparameters("ppo", env_id)
+        hyper = dict(runner.resolve(runner.RunConfig(task="car")).source_hyperparameters)   # the YAML's for env_id
         n_steps = int(hyper["n_steps"])
 
         def env():
@@ -59,12 +59,12 @@ def _bench_ppo(opts: Options) -> dict:
         models = {
             "plain SB3 PPO": sb3.PPO(hyper["policy"], env(), policy_kwargs=runner._policy_kwargs(hyper["policy_kwargs"]),
                                      seed=opts.seed, device="cpu", verbose=0, **plain_kwargs),
-            "MBB-PPO vi-fixed": runner.build_model(runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed,
-                                                                    ghost_critic=False), task, env()),
+            "MBB-PPO vi-fixed": runner.build_model(runner.resolve(runner.RunConfig(
+                task="car", variant="vi-fixed", seed=opts.seed, ghost_critic=False)), env()),
             "MBB-PPO vi-fixed + ghost V^pi": runner.build_model(
-                runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed), task, env()),
-            "ours baseline": runner.build_model(runner.RunConfig(task="car", variant="baseline", seed=opts.seed),
-                                                task, env()),
+                runner.resolve(runner.RunConfig(task="car", variant="vi-fixed", seed=opts.seed)), env()),
+            "ours baseline": runner.build_model(runner.resolve(runner.RunConfig(task="car", variant="baseline",
+                                                                                seed=opts.seed)), env()),
         }
         iters = opts.ppo_iters
         accs = {name: _timed_ppo(m) for name, m in models.items()}

@@ -29,13 +29,15 @@ the whole pipeline in a few minutes.
 
 from __future__ import annotations
 
+import json
 import math
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mbb_suite import task as task_lib
 from mbb_suite.io.atomic import write_text
 from mbb_suite.io.checks import UserError, check_int
 from mbb_suite.experiments.ablations_table import markdown, plot
@@ -166,7 +168,7 @@ def load_study(path: "str | Path") -> Study:
             from mbb_suite import value
 
             try:
-                value.check_metadata(value.read_metadata(vm), vm, cfg.load_task())
+                value.check_metadata(value.read_metadata(vm), vm, task_lib.load(cfg.task, cfg.task_set))
             except (ValueError, OSError) as exc:
                 raise TaskError(f"{path}: items[{k}] ({item_name}): field 'vm': {exc}") from None
         items.append(item)
@@ -215,8 +217,18 @@ def _own_folder(item: Item, variant: str) -> bool:
 
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
           seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
-    """``{item name: {variant: [RunConfig per seed]}}`` of the study (``only``: these items)."""
-    from mbb_suite.experiments.cell import RunConfig
+    """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items): every cell
+    resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
+    from mbb_suite.experiments.spec import RunConfig, resolve
+
+    resolved: dict = {}
+
+    def spec(**fields):
+        cfg = RunConfig(**fields)
+        key = json.dumps(asdict(cfg), sort_keys=True, default=str)
+        if key not in resolved:
+            resolved[key] = resolve(cfg)
+        return resolved[key]
 
     out = str(cells_root(results, quick))
     chosen = [study.item(n) for n in only] if only else list(study.items)
@@ -227,13 +239,13 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
         overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
         chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
         table[item.name] = {
-            variant: [RunConfig(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
-                                lam=item.lam if group.algo == "ppo" else 1.0, seed=seed, timesteps=steps,
-                                out=str(Path(out) / f"item-{item.name}") if _own_folder(item, variant) else out,
-                                vm=item.vm if variant != "baseline" else None,
-                                eval_every=study.eval_every, eval_episodes=1,
-                                ghost_critic=study.ghost_critic, protocol=item.protocol,
-                                protocol_options=dict(item.options), overrides=dict(overrides))
+            variant: [spec(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
+                           lam=item.lam if group.algo == "ppo" else 1.0, seed=seed, timesteps=steps,
+                           out=str(Path(out) / f"item-{item.name}") if _own_folder(item, variant) else out,
+                           vm=item.vm if variant != "baseline" else None,
+                           eval_every=study.eval_every, eval_episodes=1,
+                           ghost_critic=study.ghost_critic, protocol=item.protocol,
+                           protocol_options=dict(item.options), overrides=dict(overrides))
                       for seed in chosen_seeds]
             for variant in group.variants}
     return table
@@ -248,11 +260,11 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
     unique, held, root = {}, set(), cells_root(results, quick)
     for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
         for configs in per_variant.values():
-            for cfg in configs:
-                if ledger and recorded(cfg, root, ledger):
-                    held.add(str(cfg.run_dir()))
+            for spec in configs:
+                if ledger and recorded(spec, root, ledger):
+                    held.add(str(spec.run_dir))
                 else:
-                    unique.setdefault(str(cfg.run_dir()), cfg)
+                    unique.setdefault(str(spec.run_dir), spec)
     if held and progress:
         print(f"{len(held)} cells are in a ledger: not trained again (--retrain trains them)", flush=True)
     backend = "inline" if workers == 1 else "local"
@@ -298,20 +310,21 @@ def final_values(cfgs, root: "str | Path | None" = None, ledger: "dict | None" =
                  record: "dict | None" = None) -> ArmFinal:
     """The finished seeds' final values, how many seeds were asked for, when each crossed 0 and how often
     its KL stop fired. A seed whose cell is not finished on disk is read from ``ledger`` (see
-    :func:`read_ledger`; keyed by the cell's folder below ``root`` and :func:`cell_identity`) when it is
-    there; every seed finished on disk is added to ``record`` under the same key."""
-    from mbb_suite.experiments.cell import cell_identity, recorded_identity
+    :func:`read_ledger`; keyed by the cell's folder below ``root`` and its identity) when it is
+    there; every seed finished on disk is added to ``record`` under the same key (the identity its
+    ``config.json`` records)."""
+    from mbb_suite.experiments.spec import recorded_identity
 
     results, archived = [], 0
-    for cfg in cfgs:
-        result = seed_result(cfg)
+    for spec in cfgs:
+        result = seed_result(spec)
         if result is not None:
             if record is not None and root is not None:
-                identity = recorded_identity(cfg.run_dir())
+                identity = recorded_identity(spec.run_dir)
                 if identity:
-                    record[(ledger_cell(cfg, root), identity)] = result
+                    record[(ledger_cell(spec, root), identity)] = result
         elif ledger and root is not None:
-            result = ledger.get((ledger_cell(cfg, root), cell_identity(cfg)))
+            result = ledger.get((ledger_cell(spec, root), spec.identity))
             archived += result is not None
         if result is not None:
             results.append(result)   # otherwise not finished: counted in "seeds n/of"

@@ -3,7 +3,7 @@
 Each report of ``mbb-suite ablations`` writes ``RESULTS/figures/ablations_seeds.csv``: one row per
 finished seed, keyed by the cell's folder below the cells root and its identity (a digest of the
 resolved task, the V^M's bytes, the budget, the hyper-parameters and the protocol options that can
-change that arm: :func:`mbb_suite.experiments.cell.cell_identity`). A later report, on this or another
+change that arm: :attr:`mbb_suite.experiments.spec.CellSpec.identity`). A later report, on this or another
 machine, reads the seeds it cannot find on disk from it (and from any ``--ledger`` file), so a table
 survives the loss or deletion of its cells and a new item can be compared with an archived one. A cell
 whose settings changed has another identity: its archived seeds are not used. Training skips a cell
@@ -35,12 +35,13 @@ class SeedResult:
     kl_cut: "int | None"
 
 
-def seed_result(cfg) -> "SeedResult | None":
-    """The finished cell's :class:`SeedResult`, None while it is not finished (or has no progress row)."""
+def seed_result(spec) -> "SeedResult | None":
+    """The finished cell's :class:`SeedResult` (``spec``: its :class:`~mbb_suite.experiments.spec.CellSpec`),
+    None while it is not finished (or has no progress row)."""
     from mbb_suite.experiments.curves import read_progress
     from mbb_suite.rl.ppo import MBBPPO
 
-    run_dir = cfg.run_dir()
+    cfg, run_dir = spec, spec.run_dir
     if not (run_dir / "DONE").exists() or not (run_dir / "progress.csv").exists():
         return None
     rows = read_progress(run_dir / "progress.csv")
@@ -55,8 +56,9 @@ def seed_result(cfg) -> "SeedResult | None":
 LEDGER_FIELDS = ["cell", "identity", "success", "return", "trap", "positive_from", "kl_cuts"]
 
 
-def ledger_cell(cfg, root: "str | Path") -> str:
-    return cfg.run_dir().relative_to(Path(root)).as_posix()
+def ledger_cell(spec, root: "str | Path") -> str:
+    """The ledger's key for a cell: its folder below the cells root ``root``."""
+    return spec.run_dir.relative_to(Path(root)).as_posix()
 
 
 def _optional_int(text: str) -> "int | None":
@@ -83,11 +85,9 @@ def read_ledgers(paths) -> dict:
     return entries
 
 
-def recorded(cfg, root: "str | Path", ledger: dict) -> bool:
+def recorded(spec, root: "str | Path", ledger: dict) -> bool:
     """Does ``ledger`` hold this cell's seed, under the cell's current identity?"""
-    from mbb_suite.experiments.cell import cell_identity
-
-    return (ledger_cell(cfg, root), cell_identity(cfg)) in ledger
+    return (ledger_cell(spec, root), spec.identity) in ledger
 
 
 def read_ledger(path: "str | Path") -> dict:

@@ -56,14 +56,12 @@ from mbb_suite.io.checks import UserError, check_choice
 from mbb_suite.io.console import quiet_mujoco_log
 from mbb_suite.io.locks import FileLock
 from mbb_suite.io.signals import STOP, Interrupted, stop_on_signals, stop_reason
-# The cell's configuration and model (re-exported: ``runner.RunConfig``, ``runner.build_model``, ...).
-from mbb_suite.experiments.cell import (RunConfig, _env_id, _make_env, _sha256, build_model, cell_budget,  # noqa: F401
-                                        cell_hyperparameters, cell_vm_path,
-                                        check_cell, check_resume, _changed_since, default_vm_path,
-                                        hyperparameters, parse_options, protocol_options, task_folder,
-                                        _policy_kwargs)
+# The cell's request, its resolution and its model (re-exported: ``runner.RunConfig``, ``runner.resolve``, ...).
+from mbb_suite.experiments.cell import (CellSpec, RunConfig, build_model, changed_since, check_cell,  # noqa: F401
+                                        check_resume, make_env, parse_options, resolve)
 from mbb_suite.rl import MBBPPO, MBBTD3
 from mbb_suite.rl.common import model_vm  # noqa: F401  (the V^M of a trained model)
+from mbb_suite.experiments.spec import recorded_identity
 
 
 PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap_rate", "collision_rate",
@@ -103,11 +101,12 @@ class _Progress(BaseCallback):
     ``mode``: ``bar`` (a live tqdm bar: steps, steps/s, ETA, mean return, success), ``lines`` (one
     plain line per progress row, for logs) or ``none``."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, task: task_lib.Task, row_every: int, total: int,
-                 episodes: int = 0, wall_time: float = 0.0, mode: str = "bar"):
+    def __init__(self, spec: CellSpec, row_every: int, episodes: int = 0, wall_time: float = 0.0,
+                 mode: str = "bar"):
         super().__init__()
         self.episodes = episodes
-        self.cfg, self.dir, self.task, self.row_every, self.total = cfg, run_dir, task, row_every, total
+        self.spec, self.cfg, self.dir, self.task = spec, spec.run, spec.run_dir, spec.task
+        self.row_every, self.total = row_every, spec.total_timesteps
         self.next_row = self.next_eval = self.next_ckpt = 0
         self.mode, self.bar = mode, None
         self.start = time.time() - wall_time   # wall_time accumulates over resumes
@@ -117,7 +116,7 @@ class _Progress(BaseCallback):
 
     @property
     def name(self) -> str:
-        return f"{self.task.name} {self.cfg.cell} seed{self.cfg.seed}"
+        return self.spec.name
 
     def _on_training_start(self):
         t = self.model.num_timesteps
@@ -342,27 +341,36 @@ def _progress_mode(progress: "str | bool | None") -> str:
     return check_choice("progress", progress, PROGRESS_MODES)
 
 
-def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
+def train(cfg: "RunConfig | CellSpec", progress: "str | bool | None" = None) -> Path:
     """Run (or resume, or skip if finished) one cell; returns its directory.
 
-    ``progress``: ``"bar"``, ``"lines"`` (one line per progress row), ``"none"``; default: a bar when
-    stdout is a terminal, else lines. Raises :class:`UserError` for a cell it cannot run as asked
-    (budget, task or V^M changed, locked by another process, no readable checkpoint) and
-    :class:`Interrupted` when a signal stopped it (after saving a checkpoint)."""
-    cfg.validate()
-    if cfg.gradient_probe and (cfg.algo != "ppo" or cfg.variant == "baseline"):
+    ``cfg``: a :class:`RunConfig` (resolved here, once) or a :class:`CellSpec`. ``progress``: ``"bar"``,
+    ``"lines"`` (one line per progress row), ``"none"``; default: a bar when stdout is a terminal, else
+    lines. Raises :class:`UserError` for a cell it cannot run as asked (budget, task or V^M changed,
+    locked by another process, no readable checkpoint) and :class:`Interrupted` when a signal stopped
+    it (after saving a checkpoint)."""
+    return run_cell(cfg, progress)[0]
+
+
+def run_cell(cfg: "RunConfig | CellSpec", progress: "str | bool | None" = None) -> "tuple[Path, bool]":
+    """:func:`train`, also saying whether this call trained (``False``: the cell had finished earlier and
+    was reused; a line says which folder and identity)."""
+    spec = cfg if isinstance(cfg, CellSpec) else resolve(cfg)
+    run = spec.run
+    if run.gradient_probe and (run.algo != "ppo" or run.variant == "baseline"):
         raise UserError("gradient_probe needs a PPO MBB variant (it compares V^M and ghost V^pi advantages)")
+    if spec.engine == "batched":   # a batch of one (mbb_suite.experiments.batched trains many)
+        from mbb_suite.experiments.batched import train_batch
+
+        return train_batch([spec], progress)[0]
     mode = _progress_mode(progress)
     torch.set_num_threads(1)
     quiet_mujoco_log()
-    task = cfg.load_task()
-    run_dir = cfg.run_dir()
-    hyper = cell_hyperparameters(cfg, task)
-    total = cell_budget(cfg, hyper)
-    check_cell(cfg)
+    run_dir = spec.run_dir
+    check_cell(spec)
     if (run_dir / "DONE").exists():
-        print(f"{run_dir}: finished earlier, skipped{_changed_since(run_dir, task)}", flush=True)
-        return run_dir
+        _report_reused(spec, changed_since(spec))
+        return run_dir, False
     if STOP.is_set():
         raise Interrupted(f"{run_dir}: not started ({stop_reason()})")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -370,43 +378,43 @@ def train(cfg: RunConfig, progress: "str | bool | None" = None) -> Path:
         if lock.taken_over:
             print(f"{run_dir}: took over the stale lock of {FileLock.describe(lock.taken_over)}", flush=True)
         if (run_dir / "DONE").exists():   # finished by the process that held the lock before us
-            print(f"{run_dir}: finished earlier, skipped", flush=True)
-            return run_dir
-        return _train_locked(cfg, task, run_dir, hyper, total, mode)
+            _report_reused(spec, "")
+            return run_dir, False
+        return _train_locked(spec, mode), True
 
 
-def _train_locked(cfg: RunConfig, task: task_lib.Task, run_dir: Path, hyper: dict, total: int, mode: str) -> Path:
-    options = protocol_options(cfg, task)
-    vm_path = cell_vm_path(cfg, task, hyper["gamma"])
-    env = _make_env(task, cfg.seed, options["td3_timeout"] if cfg.algo == "td3" else "terminal")
-    algo_cls = MBBPPO if cfg.algo == "ppo" else MBBTD3
+def _report_reused(spec: CellSpec, note: str) -> None:
+    print(f"{spec.run_dir}: finished earlier, skipped: reused that cell (identity "
+          f"{recorded_identity(spec.run_dir) or '?'}), nothing trained{note}", flush=True)
+
+
+def _train_locked(spec: CellSpec, mode: str) -> Path:
+    run_dir = spec.run_dir
+    env = make_env(spec)
+    algo_cls = MBBPPO if spec.algo == "ppo" else MBBTD3
     episodes, wall_time = 0, 0.0
     if any((run_dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
-        check_resume(run_dir, task, vm_path)
+        check_resume(spec)
     model, source = load_checkpoint(algo_cls, run_dir, env)
     if model is not None:
         episodes, wall_time = _truncate_progress(run_dir / "progress.csv", model.num_timesteps)
         print(f"{run_dir}: resuming at {model.num_timesteps} steps from {source}", flush=True)
     else:
         (run_dir / "progress.csv").unlink(missing_ok=True)
-        model = build_model(cfg, task, env)
+        model = build_model(spec, env)
     model.set_logger(_quiet_logger())
-    config = {"run": asdict(cfg), "total_timesteps": total, "task_file": str(task.path), "task_hash": task.hash,
-              "task_overrides": list(task.overrides), "task_toml": task.source,
-              "env_id": _env_id(task), "hyperparameters": hyper,
-              "protocol": {"name": cfg.protocol, "options": cfg.protocol_options, "resolved": options},
-              "vm": {"path": vm_path, "sha256": _sha256(Path(vm_path))} if vm_path else None,
+    config = {**spec.to_config(),
               "versions": {"mbb_suite": mbb_suite.__version__, "torch": torch.__version__,
                            "stable_baselines3": __import__("stable_baselines3").__version__}}
     write_text(run_dir / "config.json", json.dumps(config, indent=2, default=str))
-    row_every = model.n_steps if cfg.algo == "ppo" else 1000
-    callback = _Progress(cfg, run_dir, task, row_every, total, episodes, wall_time, mode)
-    if cfg.gradient_probe:
+    row_every = model.n_steps if spec.algo == "ppo" else 1000
+    callback = _Progress(spec, row_every, episodes, wall_time, mode)
+    if spec.run.gradient_probe:
         from mbb_suite.rl.gradients import GradientProbe
 
         model.batch_hooks = [GradientProbe(run_dir / "probe")]
     try:
-        model.learn(total_timesteps=max(0, total - model.num_timesteps), callback=callback,
+        model.learn(total_timesteps=max(0, spec.total_timesteps - model.num_timesteps), callback=callback,
                     reset_num_timesteps=False)
     except KeyboardInterrupt:   # Ctrl-C without our handlers, a second signal, a cancelled Ray task
         callback.save_resume_point()
@@ -433,9 +441,16 @@ def add_train_parser(subparsers) -> None:
                    help="baseline | vi-fixed | vi-update | mpc-fixed | mpc-update (TD3: baseline | vi-fixed | mpc-fixed)")
     p.add_argument("--lam", type=float, default=1.0, help="GAE lambda (PPO)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", help="several seeds, e.g. 0-4 or 0,2,5 (with --engine batched: one batch)")
+    p.add_argument("--engine", choices=["sb3", "batched"], default="sb3",
+                   help="sb3 (the reference implementation, default) | batched (N seeds in one process, PPO)")
     p.add_argument("--timesteps", type=int, help="default: n_timesteps of baselines/<algo>.yml (300K)")
     p.add_argument("--out", default="results")
-    p.add_argument("--vm", help="V^M artifact (default: baselines/vm_<vi|mpc>_<task>.pt)")
+    p.add_argument("--vm", help="V^M artifact for an MBB variant. Default: under --protocol paper the reference's "
+                   "recovered V^M where one exists (the car's VI network); otherwise the artifact whose value hash "
+                   "and gamma match the task, looked up in the user data folder first, then baselines/ "
+                   "(mbb_suite.value.default_artifact). Another artifact trains another cell (folder suffix "
+                   "-vm<hash>)")
     p.add_argument("--eval-every", type=int, default=10240)
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--protocol", default="fair", help="training machinery: fair (equal for every arm, default) | "
@@ -445,11 +460,34 @@ def add_train_parser(subparsers) -> None:
     p.set_defaults(func=_run_train)
 
 
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,2,5"`` -> [0, 2, 5]; ranges and lists combine (``"0-2,7"``)."""
+    seeds = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            seeds += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+        except ValueError:
+            raise UserError(f"--seeds {text!r}: expected seeds like 0-4 or 0,2,5") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise UserError(f"--seeds {text!r}: expected distinct seeds >= 0, e.g. 0-4")
+    return seeds
+
+
 def _run_train(args) -> int:
-    cfg = RunConfig(task=args.task, task_set=tuple(args.set), algo=args.algo, variant=args.variant, lam=args.lam, seed=args.seed,
-                    timesteps=args.timesteps, out=args.out, vm=args.vm, eval_every=args.eval_every,
-                    eval_episodes=args.eval_episodes, protocol=args.protocol,
-                    protocol_options=parse_options(args.option))
-    run_dir = train(cfg)
-    print(f"wrote {run_dir}  (model.zip, progress.csv, config.json)")
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+    cfgs = [RunConfig(task=args.task, task_set=tuple(args.set), algo=args.algo, variant=args.variant, lam=args.lam,
+                      seed=seed, timesteps=args.timesteps, out=args.out, vm=args.vm, eval_every=args.eval_every,
+                      eval_episodes=args.eval_episodes, protocol=args.protocol,
+                      protocol_options=parse_options(args.option), engine=args.engine) for seed in seeds]
+    specs = [resolve(cfg) for cfg in cfgs]
+    if args.engine == "batched":
+        from mbb_suite.experiments.batched import train_batch
+
+        done = train_batch(specs)
+    else:
+        done = [run_cell(spec) for spec in specs]
+    for run_dir, trained in done:
+        if trained:
+            print(f"wrote {run_dir}  (model.zip, progress.csv, config.json)")
     return 0

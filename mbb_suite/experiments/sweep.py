@@ -27,13 +27,13 @@ from __future__ import annotations
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 from mbb_suite.io.checks import UserError, check_choice, check_int
 from mbb_suite.io.signals import STOP, Interrupted, init_worker_process, stop_on_signals, stop_reason, worker_job
-from mbb_suite.experiments.cell import RunConfig
+from mbb_suite.experiments.spec import CellSpec, RunConfig, resolve
 from mbb_suite.task import TaskError, _Reader, read_toml
 
 
@@ -198,11 +198,23 @@ class SweepInterrupted(Interrupted):
         self.results = results
 
 
-def _status(cfg_fields: dict, status: str, **extra) -> dict:
-    return {"cell": RunConfig(**cfg_fields).label, "status": status, **extra}
+def _status(job: dict, status: str, **extra) -> dict:
+    return {"cell": job["label"], "status": status, **extra}
 
 
-def _run_cell(cfg_fields: dict, progress: str = "none") -> dict:
+def _job(cell: "RunConfig | CellSpec") -> dict:
+    """A cell resolved once, here (the workers train the spec and never resolve it again); a cell that
+    does not resolve (a broken task file, a missing V^M) becomes a job that fails with that error."""
+    if isinstance(cell, CellSpec):
+        return {"label": str(cell.run_dir), "spec": cell}
+    try:
+        spec = resolve(cell)
+    except Exception as exc:  # noqa: BLE001  (reported as the cell's failure, not the sweep's)
+        return {"label": cell.label, "spec": None, "error": f"{type(exc).__name__}: {exc}"}
+    return {"label": str(spec.run_dir), "spec": spec}
+
+
+def _run_cell(job: dict, progress: str = "none") -> dict:
     """One cell in a worker: returns its status instead of raising, so one failure stops nothing."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -211,19 +223,18 @@ def _run_cell(cfg_fields: dict, progress: str = "none") -> dict:
     from mbb_suite.experiments import runner
 
     torch.set_num_threads(1)
-    cfg = RunConfig(**cfg_fields)
+    if job["spec"] is None:
+        return _status(job, "failed", error=job["error"])
     with worker_job():   # the sweep process died: the cell stops, and nobody waits for its result
         try:
             if STOP.is_set():
-                return {"cell": cfg.label, "status": "not started"}
-            finished = (cfg.run_dir() / "DONE").exists()
-            runner.train(cfg, progress=progress)   # checks the budget, skips a finished cell
-            return {"cell": cfg.label, "status": "skipped" if finished else "done"}
+                return _status(job, "not started")
+            _, trained = runner.run_cell(job["spec"], progress=progress)   # checks the budget, skips a finished cell
+            return _status(job, "done" if trained else "skipped")
         except KeyboardInterrupt as exc:   # Interrupted (a signal: checkpoint saved) or a cancelled Ray task
-            return {"cell": cfg.label, "status": "interrupted", "error": str(exc) or type(exc).__name__}
+            return _status(job, "interrupted", error=str(exc) or type(exc).__name__)
         except Exception as exc:  # noqa: BLE001  (reported, not raised)
-            return {"cell": cfg.label, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                    "traceback": traceback.format_exc()}
+            return _status(job, "failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
 
 
 def _reporter(total: int, enabled: bool):
@@ -322,12 +333,13 @@ def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, 
     return run_cells(sweep.cells(out), sweep.name, backend, workers, address, progress)
 
 
-def run_cells(cells: list[RunConfig], name: str, backend: str = "local", workers: int | None = None,
+def run_cells(cells: "list[RunConfig | CellSpec]", name: str, backend: str = "local", workers: int | None = None,
               address: str | None = None, progress: bool = True) -> list[dict]:
-    """Run a list of cells like a sweep (:func:`run_sweep`; ``name`` for its messages)."""
+    """Run a list of cells (requests or resolved specs) like a sweep (:func:`run_sweep`; ``name`` for its
+    messages). Each request is resolved once, in this process."""
     check_choice("backend", backend, ("local", "inline", "ray"))
     check_int("--workers", workers, 1, optional=True)
-    jobs = [asdict(c) for c in cells]
+    jobs = [_job(c) for c in cells]
     workers = workers or os.cpu_count() or 1
     cell_progress = "lines" if progress else "none"
     report = _reporter(len(jobs), progress)

@@ -105,10 +105,18 @@ def _task_name(entry) -> str:
     return task_entry(entry)[0]
 
 
+# Each target's sweep files, by exact name (baselines/sweeps/<name>.toml): a new file joins a target only here.
+SWEEP_FILES = {"fig2": ("fig2",), "fig3": ("fig3",), "fig4": ("fig4_car", "fig4_quadrotor"), "fig6": ("fig6",),
+               "fig7": ("fig7",)}
+
+
 def _sweeps(name: str) -> list[Path]:
-    files = sorted(data_dir("baselines").joinpath("sweeps").glob(f"{name}*.toml"))
-    if not files:
-        raise FileNotFoundError(f"no sweep file baselines/sweeps/{name}*.toml")
+    """The sweep files of ``name`` (:data:`SWEEP_FILES`; a name not listed there is one file of that name)."""
+    folder = data_dir("baselines").joinpath("sweeps")
+    files = [folder / f"{stem}.toml" for stem in SWEEP_FILES.get(name, (name,))]
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise FileNotFoundError(f"no sweep file {', '.join(str(m) for m in missing)} (target {name})")
     return files
 
 
@@ -139,12 +147,17 @@ def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = N
     return sweeps
 
 
-def _cell_dir(sweep, task: str, algo: str, variant: str, lam: float) -> Path:
-    from mbb_suite.rl.protocol import suffix
+def _cell_dir(sweep, task, algo: str, variant: str, lam: float) -> Path:
+    """The folder (every seed) of the sweep's cell for ``task`` (a task entry of the sweep), ``algo``,
+    ``variant`` and ``lam``: its first seed's :attr:`CellSpec.run_dir` parent, resolved as training does."""
+    from mbb_suite.experiments.spec import resolve
 
-    lam_tag = f"lam{lam:g}" if algo == "ppo" else "lam-"
-    tag = suffix(sweep.protocol, sweep.protocol_options, algo, variant)
-    return Path(sweep.out) / task / f"{algo}-{variant}-{lam_tag}{tag}"
+    for cfg in sweep.cells():
+        entry = cfg.task if not cfg.task_set else (cfg.task, cfg.task_set)
+        if (task in (cfg.task, entry) and cfg.algo == algo and cfg.variant == variant
+                and (algo != "ppo" or cfg.lam == lam)):
+            return resolve(cfg).run_dir.parent
+    raise ValueError(f"{sweep.name}: no cell for task {task!r}, {algo} {variant} lambda {lam:g}")
 
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> Path:
@@ -206,4 +219,7 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
 
 
 def _cells_of(sweeps) -> list[str]:
-    return sorted({str(Path(c.run_dir()).parent) for s in sweeps for c in s.cells()})
+    """Every cell folder (all seeds) of the sweeps, resolved as training does."""
+    from mbb_suite.experiments.spec import resolve
+
+    return sorted({str(resolve(c).run_dir.parent) for s in sweeps for c in s.cells()})

@@ -37,8 +37,9 @@ def choose_trap_and_goal_runs(sweep, iteration: int, n_steps: int) -> dict[str, 
     different runs. ``qualified`` says whether the margin is positive (else the run is only the closest)."""
     candidates = []
     for cfg in sweep.cells():
-        goal, trap = _rates_at(cfg.run_dir(), iteration * n_steps)
-        candidates.append({"run": cfg.run_dir(), "variant": cfg.variant, "goal": goal, "trap": trap})
+        run_dir = cfg.run_dir()
+        goal, trap = _rates_at(run_dir, iteration * n_steps)
+        candidates.append({"run": run_dir, "variant": cfg.variant, "goal": goal, "trap": trap})
     goal_run = max(candidates, key=lambda c: (c["goal"] - c["trap"], c["goal"]))
     rest = [c for c in candidates if c is not goal_run] or candidates
     trap_run = max(rest, key=lambda c: (c["trap"] - c["goal"], c["trap"]))
