@@ -13,12 +13,13 @@ export MUJOCO_GL ?= egl
 # TASKS=car (comma-separated) runs only those panels of a target with several tasks (fig2, table1, fig4, fig7),
 # into RESULTS/figures/NAME_TASKS.* (e.g. fig4_car.png): the whole figure is not overwritten.
 # OPTIONS="forced_reset=fresh" (space-separated KEY=VALUE) flips protocol options on top of PROTOCOL, into
-# NAME[_TASKS]_KEY-VALUE.* (e.g. fig4_car_forced_reset-fresh.png).
+# NAME[_TASKS]_KEY-VALUE.* (e.g. fig4_car_forced_reset-fresh.png). ENGINE=batched trains each arm's PPO seeds
+# as one batch per worker (BATCH= seeds at most, default 10; TD3 and fig6 stay on SB3), into NAME_..._batched.*.
 RESULTS ?= $(if $(QUICK),results/quick,results)
 FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
 	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
 	$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(V0),--v0) $(if $(TASKS),--tasks $(TASKS)) \
-	$(foreach o,$(OPTIONS),--option $(o))
+	$(foreach o,$(OPTIONS),--option $(o)) $(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -47,7 +48,8 @@ fig2 fig3 fig4 fig5 fig6 fig7 table1: setup
 # $(RESULTS)/figures/ablations.{csv,md,png}; QUICK=1 runs every item at one seed and 512 steps (results/quick).
 ablations: setup
 	$(VENV)/bin/mbb-suite ablations --results $(RESULTS) $(if $(QUICK),--quick) \
-		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS))
+		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
+		$(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
 
 figures: fig2 table1 fig3 fig4 fig5 fig6 fig7
 

@@ -216,9 +216,9 @@ def _own_folder(item: Item, variant: str) -> bool:
 
 
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
-          seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None) -> dict:
-    """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items): every cell
-    resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
+          seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None, engine: str = "sb3") -> dict:
+    """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items; ``engine``:
+    ``batched`` for the PPO groups, TD3 stays on SB3): every cell resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
     from mbb_suite.experiments.spec import RunConfig, resolve
 
     resolved: dict = {}
@@ -245,20 +245,22 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
                            vm=item.vm if variant != "baseline" else None,
                            eval_every=study.eval_every, eval_episodes=1,
                            ghost_critic=study.ghost_critic, protocol=item.protocol,
-                           protocol_options=dict(item.options), overrides=dict(overrides))
+                           protocol_options=dict(item.options), overrides=dict(overrides),
+                           engine=engine if group.algo == "ppo" else "sb3")
                       for seed in chosen_seeds]
             for variant in group.variants}
     return table
 
 
 def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: int | None = None,
-        seeds=None, only=None, workers: int | None = None, progress: bool = True, ledger=None) -> list[dict]:
+        seeds=None, only=None, workers: int | None = None, progress: bool = True, ledger=None,
+        engine: str = "sb3", batch: int = 10) -> list[dict]:
     """Train every cell of the study not finished yet (shared cells once), as a sweep; a cell whose
     seed ``ledger`` holds (:func:`~mbb_suite.experiments.ledger.recorded`) is not trained again."""
     from mbb_suite.experiments.sweep import run_cells
 
     unique, held, root = {}, set(), cells_root(results, quick)
-    for per_variant in cells(study, results, quick, timesteps, seeds, only).values():
+    for per_variant in cells(study, results, quick, timesteps, seeds, only, engine).values():
         for configs in per_variant.values():
             for spec in configs:
                 if ledger and recorded(spec, root, ledger):
@@ -268,7 +270,7 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
     if held and progress:
         print(f"{len(held)} cells are in a ledger: not trained again (--retrain trains them)", flush=True)
     backend = "inline" if workers == 1 else "local"
-    return run_cells(list(unique.values()), study.name, backend, workers, progress=progress)
+    return run_cells(list(unique.values()), study.name, backend, workers, progress=progress, batch=batch)
 
 
 def iqm(values: np.ndarray) -> float:
@@ -338,8 +340,14 @@ def _steps(crossing: list) -> str:
     return " ".join("—" if t is None else f"{t / 1000:.0f}K" for t in crossing)
 
 
+def table_stem(quick: bool = False, engine: str = "sb3") -> str:
+    """The table's file name: ``ablations[_quick][_batched]`` (the ledger is shared: its keys hold the
+    engine, through the cell's folder and identity)."""
+    return "ablations" + ("_quick" if quick else "") + ("_batched" if engine == "batched" else "")
+
+
 def report(study: Study, results: "str | Path", quick: bool = False, timesteps=None, seeds=None, only=None,
-           ledgers=(), tables=()) -> list[dict]:
+           ledgers=(), tables=(), engine: str = "sb3") -> list[dict]:
     """The study's table (one row per item and arm, the effect on the MBB arm's row; items with no
     finished seed are left out), written to ``RESULTS/figures/ablations[_quick].{csv,md,png}``;
     returns the rows. Seeds not finished on disk are read from the ledger
@@ -347,9 +355,9 @@ def report(study: Study, results: "str | Path", quick: bool = False, timesteps=N
     the ledger is then rewritten with every seed it held plus those finished on disk. An item with an arm
     that has no seed (on disk or in a ledger) takes both its rows from the earlier tables ``tables``
     (:func:`read_table`) where they have it."""
-    table = cells(study, results, quick, timesteps, seeds, only)
+    table = cells(study, results, quick, timesteps, seeds, only, engine)
     figures = Path(results) / "figures"
-    stem = "ablations_quick" if quick else "ablations"
+    stem = table_stem(quick, engine)
     root, own = cells_root(results, quick), own_ledger(results, quick)
     ledger = read_ledgers(ledger_paths(results, quick, ledgers))
     record, earlier = dict(ledger), {}
@@ -425,6 +433,9 @@ def add_ablations_parser(subparsers) -> None:
     p.add_argument("--timesteps", type=int, help="override every group's budget")
     p.add_argument("--seeds", type=int, help="the first N seeds of the study")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
+    p.add_argument("--engine", choices=["sb3", "batched"], default="sb3",
+                   help="sb3 (default) | batched: each arm's PPO seeds as one batch (the TD3 group stays sb3)")
+    p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
     p.add_argument("--report", action="store_true", help="only write the table from the finished cells")
     p.add_argument("--ledger", action="append", default=[], metavar="FILE",
                    help="a per-seed ledger (e.g. docs/img/ablations/ablations_seeds.csv) to read the seeds "
@@ -455,12 +466,12 @@ def _run_ablations(args) -> int:
     if not args.report:
         ledger = None if args.retrain else read_ledgers(ledger_paths(args.results, args.quick, args.ledger))
         statuses = run(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
-                       workers=args.workers, ledger=ledger)
+                       workers=args.workers, ledger=ledger, engine=args.engine, batch=args.batch)
         failed = [s for s in statuses if s["status"] == "failed"]
         for s in failed:
             print(f"failed  {s['cell']}: {s.get('error', '').strip().splitlines()[-1] if s.get('error') else ''}")
     rows = report(study, args.results, quick=args.quick, timesteps=args.timesteps, seeds=seeds, only=only,
-                  ledgers=args.ledger, tables=args.table)
-    stem = "ablations_quick" if args.quick else "ablations"
+                  ledgers=args.ledger, tables=args.table, engine=args.engine)
+    stem = table_stem(args.quick, args.engine)
     print(f"wrote {Path(args.results) / 'figures' / stem}.csv/.md/.png ({len(rows)} rows)")
     return 0

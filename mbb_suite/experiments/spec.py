@@ -169,6 +169,10 @@ class CellSpec:
         return self.run.seed
 
     @property
+    def wants_ghost(self) -> bool:
+        return self.run.wants_ghost
+
+    @property
     def gamma(self) -> float:
         return float(self.hyperparameters["gamma"])
 

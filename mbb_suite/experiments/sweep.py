@@ -58,6 +58,7 @@ class Sweep:
     ghost_critic: bool | None = None   # None: where something reads it (RunConfig.wants_ghost)
     protocol: str = "fair"
     protocol_options: dict = field(default_factory=dict)
+    engine: str = "sb3"                # "batched": PPO cells of one arm train as one batch (D11)
 
     def cells(self, out: str | None = None) -> list[RunConfig]:
         """Every runnable cell, in file order (PPO x lambda; TD3 once, fixed variants only)."""
@@ -81,7 +82,9 @@ class Sweep:
                                                    ghost_critic=self.ghost_critic,
                                                    protocol=self.protocol,
                                                    protocol_options=dict(self.protocol_options),
-                                                   overrides=dict(self.overrides.get(algo, {}))))
+                                                   overrides=dict(self.overrides.get(algo, {})),
+                                                   engine=self.engine if algo == "ppo" and not self.gradient_probe
+                                                   else "sb3"))   # TD3 and the gradient probe: SB3 only
         return cells
 
 
@@ -174,6 +177,7 @@ def load_sweep(path: "str | Path") -> Sweep:
         raise r.error("ghost_critic", f"expected true or false, got {ghost!r}")
     protocol = r.string("protocol", "fair")
     protocol_options = r._raw("protocol_options", {})
+    engine = r.string("engine", "sb3")
     overrides = r._raw("overrides", {})
     if not isinstance(overrides, dict) or not all(k in ("ppo", "td3") and isinstance(v, dict)
                                                   for k, v in overrides.items()):
@@ -181,7 +185,7 @@ def load_sweep(path: "str | Path") -> Sweep:
     r.done()
     sweep = Sweep(name, path, tasks, algos, variants, lams, tuple(seeds_raw), timesteps, out, eval_every,
                   eval_episodes, overrides, tuple(snapshots), replay_every, replay_episodes, probe, ghost,
-                  protocol, protocol_options)
+                  protocol, protocol_options, engine)
     try:
         sweep.cells()   # every cell's settings, checked by RunConfig
     except UserError as exc:
@@ -199,7 +203,34 @@ class SweepInterrupted(Interrupted):
 
 
 def _status(job: dict, status: str, **extra) -> dict:
+    """A job's status; a batch job's is one status per cell (``{"batch": [...]}``)."""
+    if "batch" in job:
+        return {"batch": [{"cell": label, "status": status, **extra} for label in job["batch"]]}
     return {"cell": job["label"], "status": status, **extra}
+
+
+def _flatten(results: list) -> list[dict]:
+    return [r for result in results for r in (result["batch"] if "batch" in result else [result])]
+
+
+def _batches(jobs: list[dict], size: int) -> list[dict]:
+    """The ``engine = "batched"`` cells grouped into batches of at most ``size`` cells of one arm
+    (:func:`mbb_suite.experiments.batched.arm_key`); every other job as it is."""
+    from mbb_suite.experiments.batched import arm_key
+
+    out, arms = [], {}
+    for job in jobs:
+        spec = job.get("spec")
+        if spec is None or spec.engine != "batched":
+            out.append(job)
+            continue
+        arms.setdefault(arm_key(spec), []).append(spec)
+    for specs in arms.values():
+        for i in range(0, len(specs), size):
+            chunk = specs[i:i + size]
+            out.append({"label": f"{chunk[0].run_dir.parent} seeds {','.join(str(s.seed) for s in chunk)}",
+                        "specs": chunk, "batch": [str(s.run_dir) for s in chunk]})
+    return out
 
 
 def _job(cell: "RunConfig | CellSpec") -> dict:
@@ -223,6 +254,8 @@ def _run_cell(job: dict, progress: str = "none") -> dict:
     from mbb_suite.experiments import runner
 
     torch.set_num_threads(1)
+    if "specs" in job:
+        return _run_batch(job, progress)
     if job["spec"] is None:
         return _status(job, "failed", error=job["error"])
     with worker_job():   # the sweep process died: the cell stops, and nobody waits for its result
@@ -237,15 +270,32 @@ def _run_cell(job: dict, progress: str = "none") -> dict:
             return _status(job, "failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
 
 
+def _run_batch(job: dict, progress: str) -> dict:
+    """One batch of cells (``--engine batched``) in a worker: one status per cell."""
+    from mbb_suite.experiments.batched import train_batch
+
+    with worker_job():
+        try:
+            if STOP.is_set():
+                return _status(job, "not started")
+            done = train_batch(job["specs"], progress=progress)
+            return {"batch": [{"cell": str(d), "status": "done" if trained else "skipped"} for d, trained in done]}
+        except KeyboardInterrupt as exc:
+            return _status(job, "interrupted", error=str(exc) or type(exc).__name__)
+        except Exception as exc:  # noqa: BLE001  (reported, not raised)
+            return _status(job, "failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+
+
 def _reporter(total: int, enabled: bool):
     """Prints one line per finished cell (plain lines: workers print theirs too)."""
     count = [0]
 
     def report(result: dict) -> None:
-        count[0] += 1
-        if enabled:
-            error = f"  {result['error']}" if result["status"] == "failed" else ""
-            print(f"[{count[0]}/{total}] {result['status']:8s} {result['cell']}{error}", flush=True)
+        for one in result["batch"] if "batch" in result else [result]:
+            count[0] += 1
+            if enabled:
+                error = f"  {one['error']}" if one["status"] == "failed" else ""
+                print(f"[{count[0]}/{total}] {one['status']:8s} {one['cell']}{error}", flush=True)
 
     return report
 
@@ -324,25 +374,29 @@ def _run_ray(jobs: list[dict], workers: int, address: str | None, cell_progress:
 
 
 def run_sweep(sweep: Sweep, backend: str = "local", workers: int | None = None, address: str | None = None,
-              out: str | None = None, progress: bool = True) -> list[dict]:
+              out: str | None = None, progress: bool = True, batch: int = 10) -> list[dict]:
     """Run every cell; returns one status dict per cell (``done``, ``skipped`` or ``failed`` + error).
 
     Every cell is checked before any starts (``UserError``). ``progress``: one line per finished cell
     and the cells' own progress lines. SIGINT/SIGTERM stop the sweep: running cells save a checkpoint
     and stop, queued ones never start, and :class:`SweepInterrupted` (with every status) is raised."""
-    return run_cells(sweep.cells(out), sweep.name, backend, workers, address, progress)
+    return run_cells(sweep.cells(out), sweep.name, backend, workers, address, progress, batch)
 
 
 def run_cells(cells: "list[RunConfig | CellSpec]", name: str, backend: str = "local", workers: int | None = None,
-              address: str | None = None, progress: bool = True) -> list[dict]:
+              address: str | None = None, progress: bool = True, batch: int = 10) -> list[dict]:
     """Run a list of cells (requests or resolved specs) like a sweep (:func:`run_sweep`; ``name`` for its
-    messages). Each request is resolved once, in this process."""
+    messages). Each request is resolved once, in this process. Cells of ``engine = "batched"`` run as
+    batches of at most ``batch`` seeds of one arm, one batch per worker."""
     check_choice("backend", backend, ("local", "inline", "ray"))
     check_int("--workers", workers, 1, optional=True)
+    check_int("--batch", batch, 1)
     jobs = [_job(c) for c in cells]
+    total = len(jobs)
+    jobs = _batches(jobs, batch)
     workers = workers or os.cpu_count() or 1
     cell_progress = "lines" if progress else "none"
-    report = _reporter(len(jobs), progress)
+    report = _reporter(total, progress)
     results: list[dict] = []
     with stop_on_signals():
         if backend == "inline":   # one cell after the other in this process (tests, debugging)
@@ -355,7 +409,7 @@ def run_cells(cells: "list[RunConfig | CellSpec]", name: str, backend: str = "lo
         elif backend == "ray" and jobs:
             results = _run_ray(jobs, workers, address, cell_progress, report)
         stopped = stop_reason()
-    results = sorted(results, key=lambda r: r["cell"])
+    results = sorted(_flatten(results), key=lambda r: r["cell"])
     if stopped:
         counts = {s: sum(r["status"] == s for r in results) for s in ("interrupted", "not started")}
         raise SweepInterrupted(f"sweep {name} stopped ({stopped}): {counts['interrupted']} running cell(s) "
@@ -371,6 +425,9 @@ def add_sweep_parser(subparsers) -> None:
     p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--out", help="results folder (default: the file's `out`, else results/)")
+    p.add_argument("--engine", choices=["sb3", "batched"], help="override the file's engine (default: its `engine`, "
+                   "else sb3); batched: each arm's PPO seeds train as one batch per worker (TD3 stays sb3)")
+    p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
     p.set_defaults(func=_run_sweep_cli)
 
 
@@ -382,8 +439,12 @@ def _print_results(results: list[dict]) -> None:
 def _run_sweep_cli(args) -> int:
     check_int("--workers", args.workers, 1, optional=True)
     sweep = load_sweep(args.file)
+    if args.engine:
+        from dataclasses import replace
+
+        sweep = replace(sweep, engine=args.engine)
     try:
-        results = run_sweep(sweep, args.backend, args.workers, args.address, args.out)
+        results = run_sweep(sweep, args.backend, args.workers, args.address, args.out, batch=args.batch)
     except SweepInterrupted as exc:
         _print_results(exc.results)
         raise

@@ -82,6 +82,10 @@ def add_figure_parser(subparsers) -> None:
     p.add_argument("--protocol", default="paper", help="training machinery: paper (the reference's, default) | fair")
     p.add_argument("--v0", action="store_true", help="the v0 tasks (car_v0, quadrotor_v0, trap_goal_v0)")
     p.add_argument("--tasks", help="only these of the target's tasks (its panels), comma-separated, e.g. car")
+    p.add_argument("--engine", choices=["sb3", "batched"], default="sb3",
+                   help="sb3 (default) | batched: each arm's PPO seeds as one batch (TD3 and fig6 stay sb3); "
+                        "the figure is written as NAME_..._batched.*")
+    p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="flip one protocol option on top of --protocol (repeatable), e.g. --option forced_reset=fresh; "
                         "the figure is written as NAME_KEY-VALUE.* beside the protocol's own")
@@ -97,7 +101,8 @@ def _run_figure(args) -> int:
         raise UserError(f"--tasks {args.tasks!r}: expected comma-separated task names, e.g. car,quadrotor")
     from mbb_suite.experiments.cell import parse_options
 
-    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks, parse_options(args.option))
+    budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks, parse_options(args.option),
+                    args.engine, args.batch)
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         png = make_target(name, args.results, budget, args.workers)

@@ -31,6 +31,8 @@ class Budget:
     tasks: tuple = ()            # only these of a target's tasks (its panels), e.g. ("car",); () = all
     options: tuple = ()          # protocol options flipped on top of the protocol, e.g. {"forced_reset": "fresh"}
                                  # (a dict or (key, value) pairs; kept sorted)
+    engine: str = "sb3"          # "batched": the PPO cells train as batches of seeds (D11; TD3, fig6: SB3)
+    batch: int = 10              # at most this many seeds per batch
 
     def __post_init__(self) -> None:
         from mbb_suite.io.checks import check_choice, check_int
@@ -39,6 +41,8 @@ class Budget:
         check_int("--timesteps", self.timesteps, 1, optional=True)
         check_int("--seeds", self.seeds, 1, optional=True)
         check_choice("--protocol", self.protocol, tuple(PROTOCOLS))
+        check_choice("--engine", self.engine, ("sb3", "batched"))
+        check_int("--batch", self.batch, 1)
         options = dict(self.options)
         check(self.protocol, options)
         object.__setattr__(self, "tasks", tuple(self.tasks))
@@ -48,7 +52,8 @@ class Budget:
         """The target's file name under this budget: ``fig4``, ``fig4_car`` (``tasks``),
         ``fig4_car_forced_reset-fresh`` (``options``), so that a part or a variant of a figure does not
         overwrite the whole."""
-        return "_".join((target, *self.tasks, *(f"{k}-{_option_text(v)}" for k, v in self.options)))
+        return "_".join((target, *self.tasks, *(f"{k}-{_option_text(v)}" for k, v in self.options),
+                         *(("batched",) if self.engine == "batched" else ())))
 
     @property
     def label(self) -> str:
@@ -62,6 +67,8 @@ class Budget:
             setting += " with " + ", ".join(f"{k} = {_option_text(v)}" for k, v in self.options)
         if self.tasks:
             setting += f"; only {', '.join(self.tasks)}"
+        if self.engine != "sb3":
+            setting += f"; {self.engine} engine"
         if self.quick:
             return f"QUICK budget (1 seed, a few hundred steps): a pipeline check, not a result; {setting}"
         steps = f"{self.timesteps // 1000}K steps" if self.timesteps else "300K steps (paper)"
@@ -72,7 +79,8 @@ class Budget:
     def apply(self, sweep):
         """The sweep with this budget applied (timesteps, seeds, quick hyper-parameters, protocol and its
         options on top of the sweep file's, v0 tasks)."""
-        changes = {"protocol": self.protocol, "protocol_options": {**sweep.protocol_options, **dict(self.options)}}
+        changes = {"protocol": self.protocol, "protocol_options": {**sweep.protocol_options, **dict(self.options)},
+                   "engine": self.engine}
         tasks = sweep.tasks
         if self.tasks:
             tasks = tuple(t for t in tasks if _task_name(t) in self.tasks)
@@ -138,7 +146,8 @@ def run_sweeps(name: str, budget: Budget, results: Path, workers: int | None = N
         if not sweep.tasks:      # none of this file's panels were asked for
             continue
         sweep = replace(sweep, out=str(results / Path(sweep.out).name))
-        statuses = run_sweep(sweep, "inline" if workers == 1 else "local", workers, progress=progress)
+        statuses = run_sweep(sweep, "inline" if workers == 1 else "local", workers, progress=progress,
+                             batch=budget.batch)
         failed = [s for s in statuses if s["status"] == "failed"]
         if failed:
             details = "\n".join(f"  {s['cell']}: {s['error']}" for s in failed)
