@@ -8,7 +8,7 @@ from pathlib import Path
 
 import mbb_suite
 
-RANK = {"io": 0, "paths": 0, "task": 1, "scene": 2, "envs": 3, "models": 3, "vi": 4, "mpc": 4, "value": 5,
+RANK = {"io": 0, "paths": 0, "task": 1, "scene": 2, "envs": 3, "suite": 3, "models": 3, "vi": 4, "mpc": 4, "value": 5,
         "rl": 6, "experiments": 7, "viz": 8, "cli": 9, "bench": 9}
 ROOT = Path(mbb_suite.__file__).parent
 

@@ -81,7 +81,7 @@ def train_batch(specs: "list[CellSpec]", progress: "str | bool | None" = None) -
     """Train (or resume, or skip when finished) the cells of one arm as one batch; returns
     ``(run_dir, trained)`` per cell, in the order given. Raises :class:`UserError` for a batch it
     cannot train as asked and :class:`Interrupted` when a signal stopped it (after checkpointing)."""
-    from mbb_suite.experiments.runner import _progress_mode
+    from mbb_suite.experiments.cellfiles import _progress_mode
 
     check_batch(specs)
     mode = _progress_mode(progress)
@@ -127,7 +127,7 @@ class _Learner:
     """One cell of a running batch: its SB3 model (the engine's bridge), rows and episode window."""
 
     def __init__(self, spec: CellSpec):
-        from mbb_suite.experiments.runner import (CHECKPOINT, PREVIOUS_CHECKPOINT, _truncate_progress,
+        from mbb_suite.experiments.cellfiles import (CHECKPOINT, PREVIOUS_CHECKPOINT, _truncate_progress,
                                                   load_checkpoint)
         from mbb_suite.rl import MBBPPO
 
@@ -172,7 +172,7 @@ def _by_resume_point(specs: "list[CellSpec]") -> "list[list[CellSpec]]":
 
 
 def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
-    from mbb_suite.experiments.runner import (CHECKPOINT, PREVIOUS_CHECKPOINT, PROGRESS_FIELDS, evaluate,
+    from mbb_suite.experiments.cellfiles import (CHECKPOINT, PREVIOUS_CHECKPOINT, PROGRESS_FIELDS, evaluate,
                                               save_checkpoint, save_model)
     from mbb_suite.rl.batched import BatchedPPO
 
@@ -235,7 +235,7 @@ def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
 def _at_rollout_start(engine, learners: list, run) -> None:
     """The SB3 callback's ``_on_rollout_start``: a policy snapshot after the asked iterations, a Rerun
     recording every ``replay_every`` iterations (iteration = updates done so far)."""
-    from mbb_suite.experiments.runner import save_model
+    from mbb_suite.experiments.cellfiles import save_model
 
     iteration = engine.num_timesteps // engine.n_steps
     for k, lr in enumerate(learners):
@@ -249,7 +249,7 @@ def _at_rollout_start(engine, learners: list, run) -> None:
 
 
 def _record(engine, k: int, lr: "_Learner", run, iteration: int) -> None:
-    from mbb_suite.experiments.runner import recorder
+    from mbb_suite.experiments.cellfiles import recorder
 
     recorder(run.recorder)(engine.export_sb3(k, lr.model), lr.spec.task, lr.dir, iteration, run.replay_episodes,
                            seed=20_000 + lr.spec.seed * 100)
@@ -280,7 +280,7 @@ def _append(path: Path, fields: list, row: dict) -> None:
 
 
 def _report(name: str, t: int, total: int, start: float, steps0: int, learners: list) -> None:
-    from mbb_suite.experiments.runner import _duration
+    from mbb_suite.experiments.cellfiles import _duration
 
     elapsed = time.time() - start
     speed = (t - steps0) / elapsed if elapsed > 0 else math.nan   # per learner
