@@ -118,6 +118,9 @@ def test_a_run_replays_on_the_task_it_trained_on(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(config))
     summary = replay_run(run_dir, episodes=3, seed=0)
     assert max(summary["steps"]) <= 7 and "timeout" in summary["events"]   # car episodes run to 300 steps otherwise
+    best = replay_run(run_dir, episodes=1, seed=0, best_of=3)   # the demo's: one episode, the best of 3, labelled
+    assert len(best["events"]) == 1 and best["returns"][0] == max(summary["returns"])
+    assert best["chosen"] == "the best of 3 evaluation episodes"
     # a run recorded before the resolved TOML was: the task file with the recorded overrides
     older = {k: v for k, v in config.items() if k != "task_toml"} | {"task_file": task_file}
     assert recorded_task(older, run_dir).hash == config["task_hash"]

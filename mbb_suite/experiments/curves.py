@@ -56,7 +56,7 @@ def plot_band(ax, cell: "str | Path", column: str, label: str, colour=None, styl
     returns ``(timesteps, mean, std, seeds)``. ``label`` gets the seed count appended."""
     steps, values, seeds = load_cell(cell, column)
     mean, std = values.mean(axis=0), values.std(axis=0)
-    (line,) = ax.plot(steps / scale, mean, style, color=colour, label=f"{label} ({len(seeds)} seeds)")
+    (line,) = ax.plot(steps / scale, mean, style, color=colour, label=f"{label} ({len(seeds)} seed{'' if len(seeds) == 1 else 's'})")
     ax.fill_between(steps / scale, mean - std, mean + std, color=line.get_color(), alpha=0.2)   # the line's colour
     return steps, mean, std, len(seeds)
 

@@ -150,8 +150,11 @@ def recorded_task(config: dict, run_dir: "str | Path") -> "task_lib.Task":
     return task
 
 
-def replay_run(run_dir: "str | Path", episodes: int = 3, seed: int = 0, out: "str | Path | None" = None) -> dict:
-    """Re-render a trained run (``model.zip``, else its checkpoint) with its values into an ``.rrd``."""
+def replay_run(run_dir: "str | Path", episodes: int = 3, seed: int = 0, out: "str | Path | None" = None,
+               best_of: int = 0) -> dict:
+    """Re-render a trained run (``model.zip``, else its checkpoint) with its values into an ``.rrd``:
+    ``episodes`` deterministic evaluation episodes from ``seed`` on; ``best_of=N``: only the episode of
+    highest return among N (the recording's name says so)."""
     from mbb_suite.experiments.policies import ModelPolicy
 
     run_dir = Path(run_dir)
@@ -162,13 +165,18 @@ def replay_run(run_dir: "str | Path", episodes: int = 3, seed: int = 0, out: "st
     task = recorded_task(config, run_dir)
     model_path = run_dir / "model.zip" if (run_dir / "model.zip").exists() else run_dir / "checkpoint.zip"
     model = ModelPolicy(model_path).model
-    records = evaluation_episodes(model, task, episodes, seed)
+    records = evaluation_episodes(model, task, max(episodes, best_of), seed)
+    chosen = ""
+    if best_of:
+        records = [max(records, key=lambda ep: ep.total_reward)]
+        chosen = f", the best of {best_of} evaluation episodes"
     env = envs.make(task)
     try:
         path = write_recording(env, records, out or run_dir / "replay_final.rrd",
-                               name=f"{task.name}: {run_dir.parent.name}/{run_dir.name} ({model_path.name})")
+                               name=f"{task.name}: {run_dir.parent.name}/{run_dir.name} ({model_path.name}{chosen})")
     finally:
         env.close()
-    return {"path": str(path), "model": str(model_path), "events": [ep.outcome for ep in records],
+    return {"path": str(path), "model": str(model_path), "chosen": chosen.lstrip(", "),
+            "events": [ep.outcome for ep in records],
             "returns": [ep.total_reward for ep in records], "steps": [ep.steps for ep in records],
             "series": sorted(records[0].scalars) if records else []}
