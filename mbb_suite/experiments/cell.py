@@ -96,11 +96,12 @@ def load_vm(spec: CellSpec):
     or ``--vm``); clamped to the task's returns under ``vm_clip = "returns"``."""
     if spec.vm_path is None:
         return None
+    path = spec.vm_file or spec.vm_path   # a byte-identical copy where this node cannot read vm_path (Ray)
     if spec.vm_discount_override:
         # its discount is per backup, not the RL gamma: used as it is at any gamma, as the reference did
-        vm = value.load(spec.vm_path, task=spec.task, discount_override=True)
+        vm = value.load(path, task=spec.task, discount_override=True)
     else:
-        vm = value.load(spec.vm_path, task=spec.task, gamma=spec.gamma)
+        vm = value.load(path, task=spec.task, gamma=spec.gamma)
     if spec.options["vm_clip"] == "returns":
         vm = value.ClippedValue(vm, *value.return_range(spec.task))
     return vm

@@ -151,6 +151,9 @@ class CellSpec:
     cell: str                    # the cell folder's name (every seed of the arm)
     run_dir: Path
     identity: str
+    # where this process reads the V^M when it cannot read ``vm_path`` (a Ray node without the driver's
+    # disk: a copy of the same bytes, sha256 checked); never recorded, never compared
+    vm_file: "str | None" = field(default=None, compare=False)
 
     @property
     def algo(self) -> str:

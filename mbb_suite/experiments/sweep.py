@@ -11,7 +11,9 @@ the others.
 
 Backends: ``local`` (default) a process pool over the cores, one torch thread per job; ``inline``
 the cells one after the other in this process; ``ray`` one
-Ray task per cell with one CPU each, on the cluster at ``--address`` or on a local Ray instance.
+Ray task per cell with one CPU each, on the cluster at ``--address`` or on a local Ray instance; its
+nodes need no shared disk: a cell that runs on a node without this machine's results folder gets its
+folder's files and V^M with the job and sends its files back (:func:`_run_ray`, ``docs/methods.md``).
 
 Every field and every cell is checked when the file is read (a bad value raises ``TaskError`` naming
 the file and the field), so a sweep never starts half-valid. Stopping: SIGINT or SIGTERM (Ctrl-C)
@@ -27,12 +29,13 @@ from __future__ import annotations
 import os
 import traceback
 from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 
 from mbb_suite.io.checks import UserError, check_choice, check_int
 from mbb_suite.io.signals import STOP, Interrupted, init_worker_process, stop_on_signals, stop_reason, worker_job
+from mbb_suite.experiments.cluster import batch_job
 from mbb_suite.experiments.spec import CellSpec, RunConfig, resolve
 from mbb_suite.task import TaskError, _Reader, read_toml
 
@@ -227,9 +230,7 @@ def _batches(jobs: list[dict], size: int) -> list[dict]:
         arms.setdefault(arm_key(spec), []).append(spec)
     for specs in arms.values():
         for i in range(0, len(specs), size):
-            chunk = specs[i:i + size]
-            out.append({"label": f"{chunk[0].run_dir.parent} seeds {','.join(str(s.seed) for s in chunk)}",
-                        "specs": chunk, "batch": [str(s.run_dir) for s in chunk]})
+            out.append(batch_job(specs[i:i + size]))
     return out
 
 
@@ -340,7 +341,13 @@ def _run_local(jobs: list[dict], workers: int, cell_progress: str, report) -> li
 
 
 def _run_ray(jobs: list[dict], workers: int, address: str | None, cell_progress: str, report) -> list[dict]:
+    """The cells as Ray tasks of one CPU each. Cells finished in this machine's folder are skipped here
+    (nothing is sent); the others go with their folder's files and their V^M; a task on a node that
+    does not see this machine's results folder trains in a temporary folder and sends the cell's files
+    back, which are written into this machine's folder (:mod:`mbb_suite.experiments.cluster`)."""
     import ray
+
+    from mbb_suite.experiments import cluster
 
     started = not ray.is_initialized()
     if started:
@@ -348,8 +355,28 @@ def _run_ray(jobs: list[dict], workers: int, address: str | None, cell_progress:
                  log_to_driver=False)
     results = []
     try:
-        remote = ray.remote(num_cpus=1)(_run_cell)
-        pending = {remote.remote(job, cell_progress): job for job in jobs}
+        remote = ray.remote(num_cpus=1)(cluster.run_cell_ray)
+        node, vm_refs, queue = ray.get_runtime_context().get_node_id(), {}, []
+        for job in jobs:
+            finished, todo = cluster.split_finished(job)
+            if finished is not None:   # skipped (or failing at once: no spec) here, without sending anything
+                result = _run_cell(finished, cell_progress)
+                results.append(result)
+                report(result)
+            if todo is not None:
+                queue.append(todo)
+        pending = {}
+        for job in queue:
+            try:
+                shipped = cluster.ray_job(job, node, vm_refs)
+            except Exception as exc:  # noqa: BLE001  (an unreadable folder or V^M: the cell's failure)
+                shipped = {"error": f"{type(exc).__name__}: {exc}"}
+            if "error" in shipped:   # another process holds the cell's folder
+                result = _status(job, "failed", error=shipped["error"])
+                results.append(result)
+                report(result)
+            else:
+                pending[remote.remote(shipped, cell_progress, _run_cell)] = shipped
         cancelled = False
         while pending:
             if STOP.is_set() and not cancelled:   # queued tasks never start; running ones get KeyboardInterrupt
@@ -360,7 +387,9 @@ def _run_ray(jobs: list[dict], workers: int, address: str | None, cell_progress:
             for ref in ready:
                 job = pending.pop(ref)
                 try:
-                    result = ray.get(ref)
+                    reply = ray.get(ref)
+                    result = (_status(job, "failed", error=reply["error"]) if "error" in reply
+                              else cluster.write_back(job, reply))
                 except ray.exceptions.TaskCancelledError:
                     result = _status(job, "interrupted", error="cancelled by a stop")
                 except Exception as exc:  # noqa: BLE001  (a worker died: report the cell)
@@ -422,7 +451,8 @@ def add_sweep_parser(subparsers) -> None:
     p = subparsers.add_parser("sweep", help="run a sweep file (tasks x algos x variants x lambdas x seeds)")
     p.add_argument("file", help="sweep TOML, e.g. baselines/sweeps/car_curve.toml")
     p.add_argument("--backend", choices=["local", "ray"], default="local")
-    p.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    p.add_argument("--address", help="Ray cluster address HEAD:PORT (default: start a local Ray instance); the "
+                   "cells' files come back to --out, no shared disk needed")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--out", help="results folder (default: the file's `out`, else results/)")
     p.add_argument("--engine", choices=["sb3", "batched"], help="override the file's engine (default: its `engine`, "
@@ -440,8 +470,6 @@ def _run_sweep_cli(args) -> int:
     check_int("--workers", args.workers, 1, optional=True)
     sweep = load_sweep(args.file)
     if args.engine:
-        from dataclasses import replace
-
         sweep = replace(sweep, engine=args.engine)
     try:
         results = run_sweep(sweep, args.backend, args.workers, args.address, args.out, batch=args.batch)
