@@ -274,10 +274,15 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
 
 
 def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle half (``scipy.stats.trim_mean(x, 0.25)``)."""
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(np.asarray(values, dtype=float), 0.25))
+    """Interquartile mean: the mean of the middle half, ``scipy.stats.trim_mean(x, 0.25)`` computed as
+    scipy does (the same partition and mean, so the same bits) without its per-call overhead (~30x: the
+    bootstrap calls it tens of thousands of times per report)."""
+    a = np.asarray(values, dtype=float).ravel()
+    if a.size == 0:
+        return math.nan
+    low = int(0.25 * a.size)
+    high = a.size - low
+    return float(np.mean(np.partition(a, (low, high - 1))[low:high]))
 
 
 def bootstrap_ci(values: np.ndarray, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:

@@ -20,7 +20,7 @@ Reliability:
 * every argument is checked when the :class:`RunConfig` is made (``--lam must be in [0, 1], got 1.5``),
   so the command line, sweeps and the Python API refuse the same things (:class:`UserError`);
 * SIGINT/SIGTERM stop a cell cleanly: it saves a checkpoint at the last completed PPO iteration and
-  raises :class:`~mbb_suite._io.Interrupted`; a second signal stops at once;
+  raises :class:`~mbb_suite.io.signals.Interrupted`; a second signal stops at once;
 * a cell is locked while a process trains it (``lock``: pid and host of the holder); a second
   process refuses, naming the holder; the lock of a dead process is taken over;
 * resuming refuses a changed task (``task_hash`` of ``config.json``) or V^M artifact (``vm.sha256``);
