@@ -68,6 +68,12 @@ def _cmd_tasks(args) -> int:
 def _cmd_render(args) -> int:
     check_int("--width", args.width, 1, 8192)
     check_int("--height", args.height, 1, 8192)
+    if args.family:
+        from mbb_suite.viz.arenas import parse_grid, render_arenas
+
+        out = render_arenas(args.family, args.split, parse_grid(args.grid), Path(args.out), min(args.width, 240))
+        print(f"wrote {out}")
+        return 0
     try:
         state = [float(v) for v in args.state.split(",")] if args.state else None
     except ValueError:
@@ -200,6 +206,13 @@ LAZY_COMMANDS.update({
 })
 
 
+# Arena families (docs/design.md D12): the arenas of a family's split, their V^M and greedy VI success.
+LAZY_COMMANDS.update({
+    "arenas": ("mbb_suite.vi.arenas_cli", "add_arenas_parser",
+               "list (and precompute the V^M of) the arenas of a family's split"),
+})
+
+
 def _add_lazy(sub, names, load) -> None:
     """The real parsers of the commands in ``load`` (None: all), placeholders for the others."""
     for name in names:
@@ -236,6 +249,9 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     p.add_argument("--state", help="comma-separated low-dim state (default: centre of the start region)")
     p.add_argument("--width", type=int, default=480)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--family", help="an arena family (tasks/families/): draw its arenas instead of --task")
+    p.add_argument("--split", default="test", choices=["train", "test"], help="the family's split (with --family)")
+    p.add_argument("--grid", default="4x4", help="ROWSxCOLS arenas in the picture (with --family)")
     p.set_defaults(func=_cmd_render)
 
     p = sub.add_parser("scene", help="print or save the composed MJCF of a task")
@@ -266,6 +282,7 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     preflight.add_preflight_parser(sub)
     _add_lazy(sub, ("sweep", "ablations", "curves", "figure", "replay"), load)
     _add_lazy(sub, ("archive", "compare", "video"), load)
+    _add_lazy(sub, ("arenas",), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too
         dests = {action.dest for action in command._actions}
         if "task" in dests and "set" not in dests and name != "demo":

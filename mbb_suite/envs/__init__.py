@@ -11,6 +11,11 @@
 
 ``gym.make(id, task=...)`` takes any task name or file of the id's robot; :func:`make` builds the raw
 env of any task by its robot kind. The class docstrings are the spec.
+
+Arena families (:mod:`mbb_suite.envs.arenas`, docs/design.md D12): ``MBB/CarArena-v1``
+(``tasks/families/car_arenas.toml``), ``gym.make(id, split="train" | "test", n_arenas=N)``. Its entry
+point is :func:`mbb_suite.vi.arenas.arena_env`, named here as a string (never imported by this
+layer): which arenas a split holds is decided by the VI.
 """
 
 from mbb_suite.envs.base import EVENTS, MBBEnv
@@ -22,6 +27,8 @@ ENV_IDS = {
     "car": "MBB/Car-v1", "quadrotor": "MBB/Quadrotor-v1", "trap_goal": "MBB/TrapGoal-v1",
     "car_v0": "MBB/Car-v0", "quadrotor_v0": "MBB/Quadrotor-v0", "trap_goal_v0": "MBB/TrapGoal-v0",
 }
+# family name -> Gymnasium id of its arena env
+ARENA_IDS = {"car_arenas": "MBB/CarArena-v1"}
 _CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv}
 _ENTRY_CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv, "trap_goal": TrapGoalEnv}
 
@@ -42,6 +49,9 @@ def register() -> None:
         cls = _ENTRY_CLASSES[task_name.removesuffix("_v0")]
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=f"{cls.__module__}:{cls.__name__}", kwargs={"task": task_name})
+    for family, env_id in ARENA_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="mbb_suite.vi.arenas:arena_env", kwargs={"family": family})
 
 
-__all__ = ["MBBEnv", "CarEnv", "QuadrotorEnv", "TrapGoalEnv", "EVENTS", "ENV_IDS", "make", "register"]
+__all__ = ["MBBEnv", "CarEnv", "QuadrotorEnv", "TrapGoalEnv", "EVENTS", "ENV_IDS", "ARENA_IDS", "make", "register"]
