@@ -51,7 +51,9 @@ ablations: setup
 		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
 		$(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
 
-figures: fig2 table1 fig3 fig4 fig5 fig6 fig7
+# make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training.
+figures: setup
+	$(if $(filter archive,$(FROM)),$(VENV)/bin/mbb-suite figure all --from-archive $(FIGURE_ARGS),$(MAKE) fig2 table1 fig3 fig4 fig5 fig6 fig7)
 
 bench: setup
 	$(PY) -m mbb_suite.bench

@@ -1,0 +1,26 @@
+"""Figures rebuilt from the archive without training: the same CSV bytes as the figure drawn from the cells."""
+
+import pytest
+
+from mbb_suite.experiments import archive, rebuild
+from mbb_suite.experiments.paper import Budget, make_target
+from mbb_suite.io.checks import UserError
+
+
+def test_a_figure_rebuilt_from_the_archive_has_the_same_csv(tmp_path, capsys):
+    budget = Budget(quick=True, tasks=("car",))
+    trained = tmp_path / "trained"
+    png = make_target("fig4", trained, budget, workers=1)
+    root = tmp_path / "archive"
+    with pytest.raises(UserError, match="not in the archive"):
+        rebuild.rebuild("fig4", budget, tmp_path / "early", root)
+    archive.add([trained / "runs"], root)
+    capsys.readouterr()
+    again = rebuild.rebuild("fig4", budget, tmp_path / "rebuilt", root)
+    out = capsys.readouterr().out
+    assert again.name == png.name
+    assert again.with_suffix(".csv").read_bytes() == png.with_suffix(".csv").read_bytes()
+    assert not list((tmp_path / "rebuilt").rglob("model.zip"))   # curves need rows only: nothing rebuilt or trained
+    assert all("nothing trained" in line for line in out.splitlines() if "finished earlier" in line)
+    with pytest.raises(UserError, match="not rebuildable"):
+        rebuild.materialise_target("fig5", budget, tmp_path / "x", root)
