@@ -86,6 +86,11 @@ def add_figure_parser(subparsers) -> None:
                    help="sb3 (default) | batched: each arm's PPO seeds as one batch (TD3 and fig6 stay sb3); "
                         "the figure is written as NAME_..._batched.*")
     p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
+    p.add_argument("--from-archive", action="store_true",
+                   help="rebuild from the archive without training: the target's cells (same budget) are written "
+                        "from it into RESULTS/runs, then the figure is drawn (docs/archive.md)")
+    p.add_argument("--archive", default=None, help="archive folder for --from-archive (default: $MBB_ARCHIVE, "
+                                                    "else baselines/archive)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="flip one protocol option on top of --protocol (repeatable), e.g. --option forced_reset=fresh; "
                         "the figure is written as NAME_KEY-VALUE.* beside the protocol's own")
@@ -105,6 +110,14 @@ def _run_figure(args) -> int:
                     args.engine, args.batch)
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
-        png = make_target(name, args.results, budget, args.workers)
+        if args.from_archive:
+            from mbb_suite.experiments.rebuild import NOT_REBUILDABLE, rebuild
+
+            if args.name == "all" and name in NOT_REBUILDABLE:
+                print(f"{name}: not rebuildable from the archive ({NOT_REBUILDABLE[name]}), skipped")
+                continue
+            png = rebuild(name, budget, Path(args.results), args.archive)
+        else:
+            png = make_target(name, args.results, budget, args.workers)
         print(f"{name}: wrote {png}, {png.with_suffix('.csv')} ({time.time() - started:.0f} s, {budget.label})")
     return 0
