@@ -2,7 +2,8 @@
 
 import pytest
 
-from mbb_suite.experiments import archive, rebuild
+from mbb_suite.experiments import archive
+from mbb_suite.experiments.paper import archived as rebuild
 from mbb_suite.experiments.paper import Budget, make_target
 from mbb_suite.io.checks import UserError
 
@@ -13,10 +14,10 @@ def test_a_figure_rebuilt_from_the_archive_has_the_same_csv(tmp_path, capsys):
     png = make_target("fig4", trained, budget, workers=1)
     root = tmp_path / "archive"
     with pytest.raises(UserError, match="not in the archive"):
-        rebuild.rebuild("fig4", budget, tmp_path / "early", root)
+        rebuild.rebuild("fig4", budget, tmp_path / "early", make_target, root)
     archive.add([trained / "runs"], root)
     capsys.readouterr()
-    again = rebuild.rebuild("fig4", budget, tmp_path / "rebuilt", root)
+    again = rebuild.rebuild("fig4", budget, tmp_path / "rebuilt", make_target, root)
     out = capsys.readouterr().out
     assert again.name == png.name
     assert again.with_suffix(".csv").read_bytes() == png.with_suffix(".csv").read_bytes()

@@ -77,6 +77,17 @@ def _write_manifest(root: Path, manifest: dict) -> None:
     write_text(root / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
 
 
+def set_figure(name: str, cells: "list[str]", rebuildable: bool, why: str = "",
+               root: "str | Path | None" = None) -> dict:
+    """Record a figure in the manifest's ``figures`` table: the keys of its cells, whether it rebuilds
+    from the archive and, if not, why (``verify`` then checks its cells are present)."""
+    root = archive_root(root)
+    manifest = read_manifest(root)
+    manifest["figures"][name] = {"cells": sorted(cells), "rebuildable": bool(rebuildable), "why": why}
+    _write_manifest(root, manifest)
+    return manifest["figures"][name]
+
+
 def list_cells(root: "str | Path | None" = None) -> list[dict]:
     """The manifest's entries, sorted by id."""
     return sorted(read_manifest(root)["cells"], key=lambda e: e["id"])

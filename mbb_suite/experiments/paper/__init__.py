@@ -111,12 +111,12 @@ def _run_figure(args) -> int:
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         if args.from_archive:
-            from mbb_suite.experiments.rebuild import NOT_REBUILDABLE, rebuild
+            from mbb_suite.experiments.paper.archived import NOT_REBUILDABLE, rebuild
 
             if args.name == "all" and name in NOT_REBUILDABLE:
                 print(f"{name}: not rebuildable from the archive ({NOT_REBUILDABLE[name]}), skipped")
                 continue
-            png = rebuild(name, budget, Path(args.results), args.archive)
+            png = rebuild(name, budget, Path(args.results), make_target, args.archive)
         else:
             png = make_target(name, args.results, budget, args.workers)
         print(f"{name}: wrote {png}, {png.with_suffix('.csv')} ({time.time() - started:.0f} s, {budget.label})")

@@ -80,10 +80,26 @@ def materialise_target(name: str, budget, results: "str | Path", root=None) -> l
     return out
 
 
-def rebuild(name: str, budget, results: "str | Path", root=None) -> Path:
+def rebuild(name: str, budget, results: "str | Path", draw, root=None) -> Path:
     """Rebuild target ``name`` from the archive into ``results`` (its cells materialised, then the figure
-    drawn with nothing to train); returns the PNG."""
-    from mbb_suite.experiments.paper import make_target
-
+    drawn by ``draw(name, results, budget, workers=1)``: :func:`mbb_suite.experiments.paper.make_target`,
+    passed in by the package that imports this module) with nothing to train; returns the PNG."""
     materialise_target(name, budget, results, root)
-    return make_target(name, results, budget, workers=1)
+    return draw(name, Path(results), budget, workers=1)
+
+
+def register(name: str, budget, root=None, stem: "str | None" = None) -> dict:
+    """Record target ``name`` under ``budget`` in the archive's ``figures`` table (as ``stem``, default the
+    figure's file stem, e.g. ``fig4_car_batched``) with the keys of its cells, rebuildable from the
+    archive where every cell is archived and the target reads nothing else (:data:`NOT_REBUILDABLE`)."""
+    import tempfile
+
+    from mbb_suite.experiments import archive
+
+    with tempfile.TemporaryDirectory() as tmp:
+        specs = target_specs(name, budget, Path(tmp))
+    keys = [f"{s.task_folder}/{s.cell}/seed{s.seed}" for s in specs]
+    missing = [k for k, s in zip(keys, specs) if archive.lookup(k, s.identity, root) is None]
+    why = NOT_REBUILDABLE.get(name, "") or (f"{len(missing)} of its {len(keys)} cells are not archived" if missing else "")
+    return archive.set_figure(stem or budget.stem(name), keys if not missing else [k for k in keys if k not in missing],
+                              not why, why, root)
