@@ -189,7 +189,7 @@ LAZY_COMMANDS = {
     "sweep": ("mbb_suite.experiments.sweep", "add_sweep_parser",
               "run a sweep file (tasks x algos x variants x lambdas x seeds)"),
     "curves": ("mbb_suite.experiments.curves", "add_curves_parser",
-               "plot learning curves (mean +- std over seeds) of result cells"),
+               "plot learning curves (IQM over seeds with a 95-percent bootstrap CI band) of result cells"),
     "figure": ("mbb_suite.experiments.paper", "add_figure_parser",
                "reproduce a figure/table of the paper (runs its sweep, then plots)"),
     "replay": ("mbb_suite.viz.replay", "add_replay_parser", "record episodes of a task into a Rerun .rrd file"),

@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -366,3 +367,56 @@ def test_a_bad_ledger_names_the_file_and_line(tmp_path, capsys):
         ablations.read_ledger(tmp_path / "missing.csv")
     assert cli.main(["ablations", "--report", "--results", str(tmp_path), "--ledger", str(tmp_path / "missing.csv")]) != 0
     assert "--ledger: no such file" in capsys.readouterr().err
+
+
+def _committed_rows():
+    """The rows of the committed report (docs/img/ablations/ablations.csv), as :func:`ablations.report` gives them."""
+    rows = []
+    with (Path(__file__).resolve().parents[1] / "docs" / "img" / "ablations" / "ablations.csv").open() as fh:
+        for r in csv.DictReader(fh):
+            if r["effect"] != "":
+                r.update({k: float(r[k]) if r[k] != "" else math.nan for k in ("effect", "effect_lo", "effect_hi")})
+            else:
+                for k in ("effect", "effect_lo", "effect_hi"):
+                    r.pop(k)
+            rows.append(r)
+    return rows
+
+
+def test_the_forest_plot_has_a_row_per_item_and_every_text_inside_its_canvas(tmp_path):
+    """Stacked panels, one per group, one row per item (its label at a readable size), the x axis -1..1 shared,
+    the compared item's effect as a hollow marker; every text inside the figure, as laid out and as saved."""
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    from mbb_suite.experiments.ablations_table import forest_figure, plot
+
+    study = ablations.load_study(STUDY)
+    rows = _committed_rows()
+    effect_rows = [r for r in rows if "effect" in r]
+    fig = forest_figure(study, rows)
+    renderer = fig.canvas.get_renderer()
+    fig.canvas.draw()
+    panels = [ax for ax in fig.axes if ax.axison]   # the legend's key has no axis
+    groups = [g for g in study.groups.values() if any(r["group"] == g.name for r in effect_rows)]
+    assert [ax.get_title(loc="left").split(":")[0] for ax in panels] == [g.label for g in groups]
+    for ax, group in zip(panels, groups):
+        mine = [r for r in effect_rows if r["group"] == group.name]
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        assert labels == [f"{r['item']}   {r['label']}" for r in mine]
+        assert all(t.get_fontsize() >= 8 for t in ax.get_yticklabels())
+        assert ax.get_xlim() == pytest.approx((-1.05, 1.05))
+        hollow = [line for line in ax.get_lines() if line.get_markerfacecolor() in ("white", "w", (1, 1, 1, 1))]
+        assert len(hollow) == sum(1 for r in mine if r["compare"])   # one per compared item
+    box = fig.bbox
+    texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+    assert len(texts) > len(effect_rows) * 2
+    extents = [t.get_window_extent(renderer) for t in texts]
+    for t, e in zip(texts, extents):
+        assert box.x0 - 1 <= e.x0 and e.x1 <= box.x1 + 1 and box.y0 - 1 <= e.y0 and e.y1 <= box.y1 + 1, t.get_text()
+    plt.close(fig)
+    # as saved (cropped to what it draws, at the figure's dpi): at least as large as the texts span
+    out = plot(study, rows, tmp_path / "forest.png")
+    height, width = plt.imread(out).shape[:2]
+    assert width >= max(e.x1 for e in extents) - min(e.x0 for e in extents)
+    assert height >= max(e.y1 for e in extents) - min(e.y0 for e in extents)

@@ -64,8 +64,9 @@ def test_curve_targets_have_every_task_series_and_metric(quick, name, tasks, ser
     seen = {(r["task"], r["series"], r["metric"]) for r in rows}
     assert seen == {(t, s, m) for t in tasks for s in series for m in metrics}
     for r in rows:
-        _finite(r, ["timesteps", "mean", "std", "seeds"])
-        assert float(r["std"]) == 0.0 and r["seeds"] == "1"   # one seed in QUICK
+        _finite(r, ["timesteps", "iqm", "ci_lo", "ci_hi", "seeds"])
+        assert float(r["ci_lo"]) == float(r["iqm"]) == float(r["ci_hi"]) and r["seeds"] == "1"   # one seed in QUICK
+    assert json.loads((quick / "figures" / f"{name}.json").read_text())["statistic"] == "IQM, 95% stratified-bootstrap CI"
 
 
 def test_fig4_has_both_lambdas_for_mbb_and_baseline(quick):
@@ -80,7 +81,7 @@ def test_fig3_has_goal_and_trap_rates_and_trajectories(quick):
     _, rows = _rows(quick, "fig3")
     assert {(r["series"], r["metric"]) for r in rows} == {(v, m) for v in ("baseline", "vi-fixed")
                                                           for m in ("success_rate", "trap_rate")}
-    assert all(0.0 <= float(r["mean"]) <= 1.0 for r in rows)
+    assert all(0.0 <= float(r[k]) <= 1.0 for r in rows for k in ("iqm", "ci_lo", "ci_hi"))
     with (quick / "figures" / "fig3_trajectories.csv").open() as fh:
         episodes = list(csv.DictReader(fh))
     assert {e["outcome"] for e in episodes} <= {"goal", "collision", "tilt", "trap", "timeout"}
@@ -131,6 +132,52 @@ def test_table1_has_every_variant_and_task_with_iqm_inside_its_interval(quick):
         if r["task"] != "all":
             _finite(r, ["return_mean", "return_std", "success_mean", "return_iqm"])
     assert "| car | baseline | 1 |" in (quick / "figures" / "table1.md").read_text()
+
+
+def _drawn(monkeypatch, quick, name, budget=None):
+    """The figure that ``name`` draws from the quick fixture's finished cells (no training)."""
+    from mbb_suite.experiments import figures, runner
+    from mbb_suite.experiments.paper import Budget
+
+    monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
+    saved = []
+    real = figures.save_figure
+    monkeypatch.setattr(figures, "save_figure", lambda fig, out: saved.append(fig) or real(fig, out))
+    paper.make_target(name, quick, budget or Budget(quick=True), workers=1)
+    return saved[-1]
+
+
+def test_fig2_draws_small_multiples_with_the_baseline_as_a_grey_reference(quick, monkeypatch):
+    from mbb_suite.experiments.paper.common import REFERENCE
+
+    fig = _drawn(monkeypatch, quick, "fig2")
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(axes) == 2 * 2 * 4          # (car, quadrotor) x (return, success) rows, one panel per MBB variant
+    for ax in axes:
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert labels[0] == "baseline (1 seed)" and len(labels) == 2 and labels[1].endswith("(1 seed)")
+        assert ax.get_lines()[0].get_color() == REFERENCE and ax.get_xlabel() == "environment steps"
+    assert [ax.get_legend().get_texts()[1].get_text() for ax in axes[:4]] == [
+        f"{v} (1 seed)" for v in PPO_VARIANTS[1:]]
+    _, rows = _rows(quick, "fig2")   # the baseline's rows once per task and metric, not once per panel
+    assert len([r for r in rows if r["series"] == "baseline"]) == len([r for r in rows if r["series"] == "vi-fixed"])
+
+
+def test_table1_of_one_task_leaves_out_the_all_panel(quick, monkeypatch):
+    from mbb_suite.experiments.paper import Budget
+
+    fig = _drawn(monkeypatch, quick, "table1", Budget(quick=True, tasks=("car",)))
+    assert [ax.get_title() for ax in fig.axes] == ["car"]
+    fig = _drawn(monkeypatch, quick, "table1")
+    assert [ax.get_title() for ax in fig.axes] == ["car", "quadrotor", "all"]
+
+
+def test_fig5_legend_draws_each_pairs_colour_and_line_style(quick, monkeypatch):
+    fig = _drawn(monkeypatch, quick, "fig5")
+    legend = fig.axes[0].get_legend()
+    entries = {t.get_text(): (h.get_color(), h.get_linestyle()) for t, h in zip(legend.get_texts(), legend.legend_handles)}
+    assert entries == {"mbb EST vs baseline GT": ("#1f77b4", "-"), "baseline EST vs baseline GT": ("#d62728", "-"),
+                       "mbb EST vs mbb GT": ("#1f77b4", "--"), "baseline EST vs mbb GT": ("#d62728", "--")}
 
 
 def test_fig5_has_four_pairs_per_policy_iteration_and_sample_size(quick):

@@ -1,9 +1,11 @@
-"""Learning curves from results trees: mean +- std over seeds of ``progress.csv`` columns."""
+"""Learning curves from results trees: the IQM over seeds of ``progress.csv`` columns with a 95 %
+stratified-bootstrap CI band (rliable's convention, :func:`iqm_band`), or mean +- std (``statistic="mean"``)."""
 
 from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,20 +52,132 @@ def load_cell(cell_dir: "str | Path", column: str = "mean_return") -> tuple[np.n
     return runs[0][1][:n], np.stack([v[:n] for _, _, v in runs]), [name for name, _, _ in runs]
 
 
+STATISTIC = "IQM, 95% stratified-bootstrap CI"   # what a curve figure's line and band are (its JSON says so)
+STATISTICS = {"iqm": STATISTIC, "mean": "mean +- std over seeds"}
+SEED_LINES = 10            # thin per-seed lines under the band where a cell has at most this many seeds
+RATE_COLUMNS = ("success_rate", "trap_rate", "collision_rate", "timeout_rate", "tilt_rate")
+
+
+def iqm(values: np.ndarray) -> np.ndarray:
+    """The interquartile mean over axis 0 (``scipy.stats.trim_mean(values, 0.25, axis=0)``, rliable's
+    ``aggregate_iqm``): the mean of the middle half, ``int(n / 4)`` values cut from each end."""
+    values = np.sort(np.asarray(values, dtype=float), axis=0)
+    n = len(values)
+    k = int(0.25 * n)
+    return values[k:n - k].mean(axis=0)
+
+
+def iqm_band(values: np.ndarray, reps: int = 2000, seed: int = 0, confidence: float = 0.95,
+             limits: "tuple[float, float] | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(iqm, ci_lo, ci_hi)`` at every x of ``values`` (seeds x T): the IQM over seeds and its percentile
+    bootstrap CI, seeds resampled with replacement (whole curves: one resample serves every x), ``reps``
+    resamples from ``numpy.random.default_rng(seed)`` so that a figure is the same each time it is drawn.
+    With one task this is rliable's stratified bootstrap (``get_interval_estimates``, ``method="percentile"``)
+    at each x. ``limits``: the band is clipped to the metric's range. One seed: the band is the line."""
+    values = np.asarray(values, dtype=float)
+    if values.ndim == 1:
+        values = values[:, None]
+    n, t = values.shape
+    centre = iqm(values)
+    if n == 1:
+        lo, hi = centre.copy(), centre.copy()
+    else:
+        idx = np.random.default_rng(seed).integers(0, n, size=(reps, n))
+        stats = np.empty((reps, t))
+        step = max(1, 4_000_000 // (n * t))          # resamples per chunk: at most ~32 MB at a time
+        for a in range(0, reps, step):
+            stats[a:a + step] = iqm(np.swapaxes(values[idx[a:a + step]], 0, 1))
+        alpha = (1.0 - confidence) / 2
+        lo, hi = np.percentile(stats, [100 * alpha, 100 * (1 - alpha)], axis=0)
+    if limits is not None:
+        lo, hi = np.clip(lo, *limits), np.clip(hi, *limits)
+    return centre, lo, hi
+
+
+def metric_range(column: str, cell: "str | Path | None" = None, task=None) -> "tuple[float, float] | None":
+    """The range a ``progress.csv`` column can take: ``[0, 1]`` for rates, the task's return range
+    (:func:`mbb_suite.value.return_range`) for returns: of the task a seed's ``config.json`` in ``cell``
+    trained on (the exact task file), else of ``task`` (a name or a Task); ``None`` where it is not known."""
+    if column in RATE_COLUMNS or column.endswith("_rate"):
+        return 0.0, 1.0
+    if "return" not in column:
+        return None
+    from mbb_suite import task as task_lib
+    from mbb_suite.value import return_range
+
+    if cell is not None:
+        import json
+
+        for config in sorted(Path(cell).glob("seed*/config.json")):
+            text = json.loads(config.read_text()).get("task_toml")
+            if text:
+                return return_range(task_lib.loads(text, origin=config))
+    if isinstance(task, tuple):   # a sweep's (task, variant set) entry: its base task
+        task = task[0]
+    return None if task is None else return_range(task)
+
+
+def steps_axis(ax, label: str = "environment steps") -> None:
+    """The x axis in environment steps, ticks as 0, 50K, 100K, ... 1M (below 1000: 256, 384, ...)."""
+    from matplotlib.ticker import FuncFormatter
+
+    def text(x, _):
+        if abs(x) < 1e3:
+            return f"{x:g}"
+        return f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}K"
+
+    ax.xaxis.set_major_formatter(FuncFormatter(text))
+    ax.set_xlabel(label)
+
+
+def seeds_text(n: int) -> str:
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
+class Band(NamedTuple):
+    steps: np.ndarray
+    centre: np.ndarray     # the IQM (or the mean)
+    lo: np.ndarray         # the CI (or mean - std), clipped to the metric's range
+    hi: np.ndarray
+    seeds: int
+    values: np.ndarray     # seeds x T
+
+
 def plot_band(ax, cell: "str | Path", column: str, label: str, colour=None, style: str = "-",
-              scale: float = 1000.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Draw one cell's mean +- std over seeds on ``ax`` (x in units of ``scale`` steps);
-    returns ``(timesteps, mean, std, seeds)``. ``label`` gets the seed count appended."""
+              limits: "tuple[float, float] | None | str" = "auto", statistic: str = "iqm",
+              seed_lines: bool = True, lw: float = 1.8, zorder: float = 2) -> Band:
+    """Draw one cell's curve on ``ax``, x in environment steps: the IQM over seeds with its 95 %
+    stratified-bootstrap CI (:func:`iqm_band`; ``statistic="mean"``: mean +- std), the band clipped to
+    ``limits`` (``"auto"``: :func:`metric_range` of the cell), and, with at most :data:`SEED_LINES` seeds,
+    each seed as a thin line (``seed_lines``). ``label`` gets the seed count appended ("1 seed", "5 seeds")."""
+    if statistic not in STATISTICS:
+        raise ValueError(f"statistic {statistic!r}: one of {', '.join(STATISTICS)}")
     steps, values, seeds = load_cell(cell, column)
-    mean, std = values.mean(axis=0), values.std(axis=0)
-    (line,) = ax.plot(steps / scale, mean, style, color=colour, label=f"{label} ({len(seeds)} seed{'' if len(seeds) == 1 else 's'})")
-    ax.fill_between(steps / scale, mean - std, mean + std, color=line.get_color(), alpha=0.2)   # the line's colour
-    return steps, mean, std, len(seeds)
+    if limits == "auto":
+        limits = metric_range(column, cell)
+    if statistic == "iqm":
+        centre, lo, hi = iqm_band(values, limits=limits)
+    else:
+        centre, std = values.mean(axis=0), values.std(axis=0)
+        lo, hi = centre - std, centre + std
+        if limits is not None:
+            lo, hi = np.clip(lo, *limits), np.clip(hi, *limits)
+    (line,) = ax.plot(steps, centre, style, color=colour, lw=lw, zorder=zorder + 0.2,
+                      label=f"{label} ({seeds_text(len(seeds))})")
+    colour = line.get_color()
+    if len(seeds) > 1:
+        ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, lw=0, zorder=zorder)
+        if seed_lines and len(seeds) <= SEED_LINES:
+            for v in values:
+                ax.plot(steps, v, "-", color=colour, lw=0.5, alpha=0.35, zorder=zorder + 0.1, label="_seed")
+    return Band(steps, centre, lo, hi, len(seeds), values)
 
 
 def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = "mean_return",
-               title: str = "", ylabel: str = "average return (last 100 episodes)") -> Path:
-    """Plot mean +- std bands of ``column`` for labelled cells and write ``out`` (PNG) and ``out.csv``."""
+               title: str = "", ylabel: str = "average return (last 100 episodes)", statistic: str = "iqm") -> Path:
+    """Plot the curves of ``column`` for labelled cells (:func:`plot_band`: IQM with a 95 % bootstrap CI, or
+    ``statistic="mean"``: mean +- std) and write ``out`` (PNG) and ``out.csv`` (``cell, timesteps, iqm,
+    ci_lo, ci_hi, seeds``, or ``cell, timesteps, mean, std, seeds``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,26 +190,35 @@ def plot_cells(cells: dict[str, "str | Path"], out: "str | Path", column: str = 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     table = []
     for label, cell in cells.items():
-        steps, mean, std, n = plot_band(ax, cell, column, label)
-        table += [(label, int(s), float(m), float(d), n) for s, m, d in zip(steps, mean, std)]
-    ax.set_xlabel("training samples (x1000)")
+        band = plot_band(ax, cell, column, label, statistic=statistic)
+        if statistic == "iqm":
+            table += [(label, int(s), float(m), float(a), float(b), band.seeds)
+                      for s, m, a, b in zip(band.steps, band.centre, band.lo, band.hi)]
+        else:
+            table += [(label, int(s), float(m), float(d), band.seeds)
+                      for s, m, d in zip(band.steps, band.centre, band.values.std(axis=0))]
+    steps_axis(ax)
     ax.set_ylabel(ylabel)
     ax.set_title(wrap_title(title, 6.4 * 0.8, fontsize=10), fontsize=10)   # the axes' width, not the figure's
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(title="IQM over seeds, 95 % bootstrap CI" if statistic == "iqm" else "mean ± std over seeds",
+              title_fontsize=8)
     save_figure(fig, out)
     with out.with_suffix(".csv").open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["cell", "timesteps", "mean", "std", "seeds"])
+        writer.writerow(["cell", "timesteps", *(("iqm", "ci_lo", "ci_hi") if statistic == "iqm" else ("mean", "std")),
+                         "seeds"])
         writer.writerows(table)
     return out
 
 
 def add_curves_parser(subparsers) -> None:
-    p = subparsers.add_parser("curves", help="plot learning curves (mean +- std over seeds) of result cells")
+    p = subparsers.add_parser("curves", help="plot learning curves (IQM over seeds with a 95-percent bootstrap CI band) of result cells")
     p.add_argument("cells", nargs="+", help="cell folders, e.g. results/car/ppo-vi-fixed-lam1 (label=folder to rename)")
     p.add_argument("--column", default="mean_return", help="progress.csv column (mean_return, success_rate, ...)")
     p.add_argument("--title", default="")
+    p.add_argument("--statistic", choices=sorted(STATISTICS), default="iqm",
+                   help="iqm (default): IQM over seeds with a 95 %% stratified-bootstrap CI band; mean: mean +- std")
     p.add_argument("--out", required=True, help="PNG path; the numbers go beside it as .csv")
     p.set_defaults(func=_run_curves)
 
@@ -109,6 +232,6 @@ def _run_curves(args) -> int:
         cells[label or Path(folder).name] = folder
     ylabel = {"mean_return": "average return (last 100 episodes)",
               "success_rate": "success rate (last 100 episodes)"}.get(args.column, args.column)
-    out = plot_cells(cells, args.out, args.column, args.title, ylabel)
+    out = plot_cells(cells, args.out, args.column, args.title, ylabel, args.statistic)
     print(f"wrote {out} and {out.with_suffix('.csv')}")
     return 0

@@ -193,16 +193,43 @@ def _label(variant: str, lam: float | None = None) -> str:
     return variant if lam is None else f"{variant} λ={lam:g}"
 
 
-CURVE_FIELDS = ["task", "series", "metric", "timesteps", "mean", "std", "seeds"]
+CURVE_FIELDS = ["task", "series", "metric", "timesteps", "iqm", "ci_lo", "ci_hi", "seeds"]
+CURVE_STATISTIC = "IQM, 95% stratified-bootstrap CI"   # every curve figure's JSON "statistic"
+CURVE_NOTE = "lines: IQM over seeds, bands: 95 % stratified-bootstrap CI, thin lines: single seeds"
+REFERENCE = "#8c8c8c"      # the baseline drawn as a grey reference in small multiples
+MAX_ARMS = 3               # a panel with more arms than this becomes small multiples (:func:`_arm_panels`)
 
 
-def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-") -> None:
-    """Plot a cell's band (``curves.plot_band``) and add its numbers to ``rows`` (CURVE_FIELDS)."""
-    from mbb_suite.experiments.curves import plot_band
+def _arm_panels(variants, baseline: str = "baseline") -> list[list[str]]:
+    """The arms of each panel: all of them in one panel where there are at most :data:`MAX_ARMS`, else small
+    multiples: one panel per arm, each with ``baseline`` (drawn as a grey reference, :func:`_curve`'s
+    ``reference``) first."""
+    variants = list(variants)
+    if len(variants) <= MAX_ARMS:
+        return [variants]
+    others = [v for v in variants if v != baseline]
+    return [[baseline, v] if baseline in variants else [v] for v in others]
 
-    steps, mean, std, n = plot_band(ax, cell, column, series, colour, style)
-    rows += [{"task": task, "series": series, "metric": column, "timesteps": int(s), "mean": float(m),
-              "std": float(d), "seeds": n} for s, m, d in zip(steps, mean, std)]
+
+def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-",
+           reference: bool = False) -> None:
+    """Plot a cell's curve (``curves.plot_band``: IQM over seeds, 95 % stratified-bootstrap CI band clipped to
+    the metric's range, thin per-seed lines) and add its numbers to ``rows`` (CURVE_FIELDS).
+    ``reference``: the cell drawn in grey behind the others (small multiples' baseline)."""
+    from mbb_suite.experiments.curves import metric_range, plot_band
+
+    limits = metric_range(column, cell, task)
+    band = plot_band(ax, cell, column, series, REFERENCE if reference else colour, style, limits=limits,
+                     lw=1.3 if reference else 1.8, zorder=1 if reference else 2)
+    rows += [{"task": task, "series": series, "metric": column, "timesteps": int(s), "iqm": float(m),
+              "ci_lo": float(a), "ci_hi": float(b), "seeds": band.seeds}
+             for s, m, a, b in zip(band.steps, band.centre, band.lo, band.hi)]
+
+
+def _rate_axis(ax, column: str) -> None:
+    """Rates on [0, 1] (with a margin); returns as they fall."""
+    if column.endswith("_rate"):
+        ax.set_ylim(-0.05, 1.05)
 
 
 def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fields, started: float,

@@ -9,7 +9,8 @@ from collections import Counter
 from pathlib import Path
 
 from mbb_suite.experiments.paper.common import (
-    COLOURS, CURVE_FIELDS, Budget, _cell_dir, _cells_of, _curve, _finish, _subplots, _write_csv, run_sweeps,
+    COLOURS, CURVE_FIELDS, CURVE_NOTE, CURVE_STATISTIC, Budget, _cell_dir, _cells_of, _curve, _finish, _subplots,
+    _write_csv, run_sweeps,
 )
 
 
@@ -39,6 +40,7 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
     """Trap-Goal goal and trap rates vs samples, and ``episodes`` trajectories of each seed's final policy
     per arm."""
     from mbb_suite import task as task_lib
+    from mbb_suite.experiments.curves import steps_axis
     from mbb_suite.experiments.figures import arena_axes, EVENT_COLOURS
 
     started = time.time()
@@ -52,8 +54,8 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
         for variant in sweep.variants:
             _curve(ax, rows, _cell_dir(sweep, task_name, "ppo", variant, lam), column, task_name, variant,
                    COLOURS.get(variant))
-        ax.set(xlabel="training samples (x1000)", ylabel=f"{title} (last 100 episodes)", title=f"{title}, λ = {lam:g}",
-               ylim=(-0.05, 1.05))
+        steps_axis(ax)
+        ax.set(ylabel=f"{title} (last 100 episodes)", title=f"{title}, λ = {lam:g}", ylim=(-0.05, 1.05))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     trajectory_rows = []
@@ -72,6 +74,6 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
                      f"{'s' if episodes > 1 else ''})\n{outcomes}\n(blue goal, pink trap, red collision, grey timeout; "
                      f"dashed: the trap)", fontsize=7.5)
     _write_csv(results / "figures" / "fig3_trajectories.csv", TRAJECTORY_FIELDS, trajectory_rows)
-    title = "Fig. 3: Trap-Goal"
+    title = f"Fig. 3: Trap-Goal (rates: {CURVE_NOTE})"
     return _finish(fig, title, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
-                   {"trajectories": trajectory_rows})
+                   {"statistic": CURVE_STATISTIC, "trajectories": trajectory_rows})

@@ -115,6 +115,12 @@ def cosine_curves(grads: dict[str, np.ndarray], minibatch: int, seed: int = 0, w
     return out
 
 
+def _pair_label(pair: str) -> str:
+    """``mbb_est_vs_baseline_gt`` -> ``mbb EST vs baseline GT``."""
+    est, gt = pair.replace("_gt", "").split("_est_vs_")
+    return f"{est} EST vs {gt} GT"
+
+
 def check_snapshot_budget(budget: Budget) -> None:
     """Refuse, before any training, a budget whose fig3 runs stop before fig3's last snapshot iteration."""
     from mbb_suite.io.checks import UserError
@@ -173,9 +179,8 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
             curve = cosine_curves(grads, minibatch, seed=iteration)
             for pair, (colour, style) in styles.items():
                 pts = [r for r in curve if r["pair"] == pair]
-                est, gt = pair.replace("_gt", "").split("_est_vs_")
                 ax.plot([r["log2_n"] for r in pts], [r["cosine"] for r in pts], style, color=colour, marker=".",
-                        label=f"{est} EST vs {gt} GT")
+                        label=_pair_label(pair))
             for r in curve:
                 rows.append({"policy": kind, "run": f"{run['variant']}/{run['run'].name}", "iteration": iteration,
                              "train_goal_rate": train_goal, "train_trap_rate": train_trap,
@@ -185,7 +190,12 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
             ax.title.set_fontsize(8)
             ax.grid(alpha=0.3)
         axes[i, 0].set_ylabel(f"{kind}-reaching policy: cosine similarity")
-    axes[0, 0].legend(fontsize=7)
+    # proxy artists, long handles, no markers: each entry shows its colour and its line style (solid: vs the
+    # baseline's GT, dashed: vs MBB's GT), which a short handle with a marker on it hides
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colour, ls=style, lw=1.8) for colour, style in styles.values()]
+    axes[0, 0].legend(handles, [_pair_label(p) for p in styles], fontsize=7, handlelength=3.5)
     title = f"Fig. 5: gradient estimates vs full-sample gradients, {samples} samples, λ = {lam:g}"
     chosen_meta = {k: {**v, "run": str(v["run"])} for k, v in chosen.items()}
     return _finish(fig, title, results / "figures", "fig5", budget, rows, FIG5_FIELDS, started, _cells_of([sweep]),

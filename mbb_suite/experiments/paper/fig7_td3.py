@@ -6,12 +6,15 @@ import time
 from pathlib import Path
 
 from mbb_suite.experiments.paper.common import (
-    COLOURS, CURVE_FIELDS, Budget, _cell_dir, _cells_of, _curve, _finish, _subplots, run_sweeps,
+    COLOURS, CURVE_FIELDS, CURVE_NOTE, CURVE_STATISTIC, Budget, _cell_dir, _cells_of, _curve, _finish, _subplots,
+    run_sweeps,
 )
 
 
 def fig7(results: Path, budget: Budget, workers=None) -> Path:
-    """Training return vs iterations (1K steps) of TD3 and MBB-TD3, car and quadrotor."""
+    """Training return vs environment steps (1 TD3 iteration = 1000 steps) of TD3 and MBB-TD3, car and quadrotor."""
+    from mbb_suite.experiments.curves import steps_axis
+
     started = time.time()
     (sweep,) = run_sweeps("fig7", budget, results, workers)
     fig, axes = _subplots(1, len(sweep.tasks), (6, 4.2))
@@ -20,9 +23,10 @@ def fig7(results: Path, budget: Budget, workers=None) -> Path:
         for variant in sweep.variants:
             _curve(ax, rows, _cell_dir(sweep, task, "td3", variant, 1.0), "mean_return", task, variant,
                    COLOURS.get(variant))
-        ax.set(xlabel="training iterations (1 = 1000 steps)", ylabel="average training return (last 100 episodes)",
-               title=f"{task}: TD3")
+        steps_axis(ax, "environment steps (1 TD3 iteration = 1000 steps)")
+        ax.set(ylabel="average training return (last 100 episodes)", title=f"{task}: TD3")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    title = "Fig. 7: TD3 vs MBB-TD3 (V^M target)"
-    return _finish(fig, title, results / "figures", "fig7", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]))
+    title = f"Fig. 7: TD3 vs MBB-TD3 (V^M target; {CURVE_NOTE})"
+    return _finish(fig, title, results / "figures", "fig7", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
+                   {"statistic": CURVE_STATISTIC})

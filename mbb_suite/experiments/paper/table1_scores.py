@@ -66,7 +66,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
     out_dir = results / "figures"
     markdown = out_dir / f"{budget.stem('table1')}.md"   # as _finish names the rest
     _markdown_table(markdown, rows, budget)
-    groups = [*sweep.tasks, "all"]
+    groups = [*sweep.tasks, "all"] if len(sweep.tasks) > 1 else list(sweep.tasks)   # one task: "all" repeats it
     fig, axes = _subplots(1, len(groups), (4, 3.2), sharey=True)
     for ax, group in zip(axes[0], groups):
         sub = [r for r in rows if r["task"] == group]
