@@ -21,7 +21,6 @@ are taken at the same iterations as the SB3 path's; the gradient probe (fig6) is
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -33,6 +32,7 @@ import numpy as np
 import torch
 
 import mbb_suite
+from mbb_suite.experiments.cellfiles import append_row, progress_row
 from mbb_suite.experiments.cell import build_model, changed_since, check_cell, check_resume, make_env
 from mbb_suite.experiments.spec import CellSpec, recorded_identity
 from mbb_suite.io.atomic import write_text
@@ -256,27 +256,14 @@ def _record(engine, k: int, lr: "_Learner", run, iteration: int) -> None:
 
 
 def _row(t: int, lr: _Learner, vm_updates: list) -> dict:
-    """A progress row as the SB3 callback writes it (``runner._Progress._write_row``)."""
+    """A progress row as the SB3 callback writes it (success = the goal event, SB3's ``is_success``)."""
     infos = list(lr.window)
-
-    def rate(event):
-        return np.mean([e.get("event") == event for e in infos]) if infos else math.nan
-
-    return {"timesteps": t, "episodes": lr.episodes,
-            "mean_return": np.mean([e["r"] for e in infos]) if infos else math.nan,
-            "success_rate": np.mean([e.get("event") == "goal" for e in infos]) if infos else math.nan,
-            "trap_rate": rate("trap"), "collision_rate": rate("collision"),
-            "vm_updated": int(vm_updates[-1]) if vm_updates else "", "eval_return": "", "eval_success": "",
-            "wall_time": round(time.time() - lr.start, 2)}
+    return progress_row(t, lr.episodes, infos, [e.get("event") == "goal" for e in infos], vm_updates,
+                        time.time() - lr.start)
 
 
 def _append(path: Path, fields: list, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fields)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
+    append_row(path, row)
 
 
 def _report(name: str, t: int, total: int, start: float, steps0: int, learners: list) -> None:

@@ -137,3 +137,28 @@ def _progress_mode(progress: "str | bool | None") -> str:
     if progress is False:
         return "none"
     return check_choice("progress", progress, PROGRESS_MODES)
+
+
+def progress_row(t: int, episodes: int, infos: list, successes: list, vm_updates, wall_time: float) -> dict:
+    """A ``progress.csv`` row (:data:`PROGRESS_FIELDS`) from the last 100 episodes' Monitor infos (``r``,
+    ``event``) and success flags, the V^M update flags so far and the wall time; the evaluation columns
+    empty (the caller fills them on evaluation rows). Both engines write their rows with it."""
+    def rate(event):
+        return np.mean([e.get("event") == event for e in infos]) if infos else math.nan
+
+    return {"timesteps": t, "episodes": episodes,
+            "mean_return": np.mean([e["r"] for e in infos]) if infos else math.nan,
+            "success_rate": np.mean(successes) if successes else math.nan,
+            "trap_rate": rate("trap"), "collision_rate": rate("collision"),
+            "vm_updated": int(vm_updates[-1]) if vm_updates else "", "eval_return": "", "eval_success": "",
+            "wall_time": round(wall_time, 2)}
+
+
+def append_row(path: Path, row: dict) -> None:
+    """Append ``row`` to the ``progress.csv`` at ``path`` (the header first when the file is new)."""
+    new = not path.exists()
+    with path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, PROGRESS_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)

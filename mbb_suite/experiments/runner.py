@@ -34,7 +34,6 @@ Reliability:
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -58,7 +57,8 @@ from mbb_suite.experiments.cell import (CellSpec, RunConfig, _policy_kwargs, bui
                                         check_cell, check_resume, make_env, parse_options, resolve)
 from mbb_suite.experiments.cellfiles import (CHECKPOINT, PREVIOUS_CHECKPOINT, PROGRESS_FIELDS,  # noqa: F401
                                              PROGRESS_MODES, RECORDERS, _duration, _progress_mode,
-                                             _truncate_progress, evaluate, load_checkpoint, recorder,
+                                             _truncate_progress, append_row, evaluate, load_checkpoint,
+                                             progress_row, recorder,
                                              save_checkpoint, save_model)
 from mbb_suite.rl import MBBPPO, MBBTD3
 from mbb_suite.rl.common import model_vm  # noqa: F401  (the V^M of a trained model)
@@ -119,28 +119,13 @@ class _Progress(BaseCallback):
         self.checkpoint()
 
     def _write_row(self, t: int) -> None:
-        infos = list(self.model.ep_info_buffer)
-
-        def rate(event):
-            return np.mean([e.get("event") == event for e in infos]) if infos else math.nan
-
-        row = {"timesteps": t, "episodes": self.episodes,
-               "mean_return": np.mean([e["r"] for e in infos]) if infos else math.nan,
-               "success_rate": np.mean(self.model.ep_success_buffer) if self.model.ep_success_buffer else math.nan,
-               "trap_rate": rate("trap"), "collision_rate": rate("collision"),
-               "vm_updated": int(getattr(self.model, "vm_updates", [0])[-1]) if getattr(self.model, "vm_updates", None)
-               else "", "eval_return": "", "eval_success": "", "wall_time": round(time.time() - self.start, 2)}
+        row = progress_row(t, self.episodes, list(self.model.ep_info_buffer), list(self.model.ep_success_buffer),
+                           getattr(self.model, "vm_updates", None), time.time() - self.start)
         if t >= self.next_eval:
             self.next_eval += self.cfg.eval_every
             row["eval_return"], row["eval_success"] = evaluate(self.model, self.task, self.cfg.eval_episodes,
                                                                seed=10_000 + self.cfg.seed * 100)
-        path = self.dir / "progress.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as fh:
-            writer = csv.DictWriter(fh, PROGRESS_FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_row(self.dir / "progress.csv", row)
         self._report(t, row)
 
     def _report(self, t: int, row: dict) -> None:

@@ -159,6 +159,21 @@ class MBBRolloutBuffer(RolloutBuffer):
             self.advantages = (self.advantages - self.advantages.mean()) / (self.advantages.std() + 1e-8)
 
 
+def check_mbb_arguments(variant: str, value_model, kl_stop, policy_loss: str, forced_reset) -> None:
+    """Refuse MBB-PPO settings that make no sense (``ValueError`` naming the argument); shared by
+    :class:`MBBPPO` and the batched engine."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
+    if (variant == "baseline") != (value_model is None):
+        raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
+    if policy_loss not in ("clip", "pg"):
+        raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
+    if not (isinstance(forced_reset, bool) or forced_reset == "fresh"):   # not 0/1: the counter rule reads `is True`
+        raise ValueError(f"forced_reset must be False, True (keep the step counter) or 'fresh', got {forced_reset!r}")
+    if kl_stop is not None and not kl_stop > 0:
+        raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
+
+
 class MBBPPO(PPO):
     """PPO whose baseline is V^M (``variant`` != "baseline") or its learned V^pi ("baseline").
 
@@ -167,16 +182,7 @@ class MBBPPO(PPO):
 
     def __init__(self, policy, env, *, variant: str = "baseline", value_model: torch.nn.Module | None = None,
                  kl_stop: float | None = None, policy_loss: str = "clip", forced_reset: "bool | str" = False, **kwargs):
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
-        if (variant == "baseline") != (value_model is None):
-            raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
-        if policy_loss not in ("clip", "pg"):
-            raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
-        if not (isinstance(forced_reset, bool) or forced_reset == "fresh"):   # not 0/1: the counter rule reads `is True`
-            raise ValueError(f"forced_reset must be False, True (keep the step counter) or 'fresh', got {forced_reset!r}")
-        if kl_stop is not None and not kl_stop > 0:
-            raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
+        check_mbb_arguments(variant, value_model, kl_stop, policy_loss, forced_reset)
         for key in ("target_kl", "clip_range_vf"):
             if kwargs.get(key) is not None:
                 raise ValueError(f"MBBPPO does not use SB3's {key}; use kl_stop (the reference's KL stop)")

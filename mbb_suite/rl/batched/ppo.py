@@ -24,7 +24,7 @@ from mbb_suite.rl.batched.rollout import Rollout, advantages as compute_advantag
 from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, clip_global, clip_per_tensor, mlp
 from mbb_suite.rl.batched.value import batched_value
 from mbb_suite.rl.common import PerTensorClippedAdam
-from mbb_suite.rl.ppo import VARIANTS
+from mbb_suite.rl.ppo import VARIANTS, check_mbb_arguments
 
 # SB3 PPO arguments the engine refuses (NotImplementedError) instead of ignoring
 UNSUPPORTED = ("use_sde", "sde_sample_freq", "target_kl", "clip_range_vf", "rollout_buffer_class",
@@ -81,16 +81,7 @@ class BatchedPPO(SB3Bridge):
             if key in UNSUPPORTED:
                 raise NotImplementedError(f"the batched engine does not support SB3's {key!r}")
             raise TypeError(f"BatchedPPO got an unexpected keyword argument {key!r}")
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
-        if (variant == "baseline") != (value_model is None):
-            raise ValueError(f"variant {variant!r} {'takes no' if variant == 'baseline' else 'needs a'} value_model")
-        if policy_loss not in ("clip", "pg"):
-            raise ValueError(f"policy_loss must be 'clip' (PPO) or 'pg' (A2C), got {policy_loss!r}")
-        if not (isinstance(forced_reset, bool) or forced_reset == "fresh"):
-            raise ValueError(f"forced_reset must be False, True (keep the step counter) or 'fresh', got {forced_reset!r}")
-        if kl_stop is not None and not kl_stop > 0:
-            raise ValueError(f"kl_stop must be None or > 0, got {kl_stop!r}")
+        check_mbb_arguments(variant, value_model, kl_stop, policy_loss, forced_reset)
         if policy != "MlpPolicy":
             raise NotImplementedError(f"policy {policy!r}: the batched engine builds SB3's 'MlpPolicy' only")
         if device != "cpu":
