@@ -190,13 +190,24 @@ def test_arena_value_reads_the_arena_of_each_row():
     obs = np.stack([o0, o1, o0])
     want = [arenas.solve_arena(arenas.arena_task("car_arenas", i)).value(o[None, :3])[0] for i, o in
             ((0, o0), (1, o1), (0, o0))]
-    vm.set_arenas([0, 1, 0])
+    # the rows' arenas from where the env returned them (the observation tags), or given
     np.testing.assert_allclose(vm.predict(obs), want)
+    np.testing.assert_allclose(vm.predict(obs, arenas=[0, 1, 0]), want)
     np.testing.assert_allclose(vm(torch.as_tensor(obs)).squeeze(-1).numpy(), np.float32(want), rtol=1e-6)
     np.testing.assert_allclose(vm.predict(obs[:1], arenas=[1]),
                                arenas.solve_arena(arenas.arena_task("car_arenas", 1)).value(o0[None, :3]))
     with pytest.raises(ValueError, match="2 arena ids for a batch of 3"):
         vm.predict(obs, arenas=[0, 1])
+    with pytest.raises(ValueError, match="row 1 of 2.*not returned by an arena env"):
+        vm.predict(np.stack([o0, o0 + 0.01]))
+    # an observation returned in two arenas (the same exact state, rays alike): ambiguous, refused
+    from mbb_suite.envs.arenas import observation_tags
+
+    odd = o0 + 0.5
+    observation_tags("car_arenas").record(odd, 0)
+    observation_tags("car_arenas").record(odd, 1)
+    with pytest.raises(ValueError, match="returned in two different arenas"):
+        vm.predict(odd[None])
 
 
 def test_cli_json_reports_vi_seconds_and_greedy_success(capsys):

@@ -8,10 +8,17 @@ an object with ``id(slot) -> arena id`` (the slot-th accepted arena of the split
 ``task(i) -> Task`` (the accepted arena's task; ``ValueError`` for a rejected id).
 ``gym.make("MBB/CarArena-v1", split=..., n_arenas=...)`` builds the env with the VI's catalogue
 through the entry point :func:`mbb_suite.vi.arenas.arena_env`.
+
+Which arena an observation was seen in (:class:`ObservationTags`, :func:`observation_tags`): every
+observation an arena env returns (reset and step) is recorded with its arena's id, per family, in
+this process, so that a V^M evaluated later on stored observations -- a rollout's steps all at once,
+minibatches, another learner's rows -- finds the arena of each row from the row itself
+(:class:`mbb_suite.value.arenas.ArenaValue`), and no learner has to carry the ids along.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +29,62 @@ from mbb_suite.envs.base import _rearm_reset_checker
 from mbb_suite.envs.car import CarEnv
 from mbb_suite.envs.quadrotor import QuadrotorEnv
 from mbb_suite.task import families
+
+
+AMBIGUOUS = -1
+
+
+class ObservationTags:
+    """The arena each recent observation of a family's envs was returned in (this process only).
+
+    Keyed by the observation's float32 bytes (how the env returns it and how SB3's buffer and the
+    batched engine store it), the newest :attr:`capacity` observations are kept (oldest dropped
+    first). An observation returned in two different arenas is marked ambiguous (:data:`AMBIGUOUS`):
+    its arena cannot be told from it. With the car's start region a box over (x, y, theta), two arenas
+    return the same float32 observation only when both are reset to the same exact state
+    (``options["state"]``).
+    """
+
+    def __init__(self, capacity: int = 1 << 18):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self._ids: "OrderedDict[bytes, int]" = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def record(self, obs: np.ndarray, arena: int) -> None:
+        """``obs`` (one observation) was returned in ``arena``."""
+        key = np.ascontiguousarray(obs, dtype=np.float32).tobytes()
+        ids = self._ids
+        old = ids.get(key)
+        ids[key] = arena if old is None or old == arena else AMBIGUOUS
+        ids.move_to_end(key)
+        if len(ids) > self.capacity:
+            ids.popitem(last=False)
+
+    def lookup(self, obs: np.ndarray) -> np.ndarray:
+        """The arena ids ``(N,)`` of observations ``(N, D)``: -1 (:data:`AMBIGUOUS`) for an observation
+        seen in two arenas, -2 for one not seen (or no longer kept)."""
+        rows = np.ascontiguousarray(np.asarray(obs, dtype=np.float32).reshape(len(obs), -1))
+        get = self._ids.get
+        return np.fromiter((get(row.tobytes(), -2) for row in rows), dtype=np.int64, count=len(rows))
+
+    def clear(self) -> None:
+        self._ids.clear()
+
+
+_TAGS: dict[str, ObservationTags] = {}
+
+
+def observation_tags(family) -> ObservationTags:
+    """The :class:`ObservationTags` of a family (by its content hash) in this process."""
+    key = families.load_family(family).hash
+    tags = _TAGS.get(key)
+    if tags is None:
+        tags = _TAGS[key] = ObservationTags()
+    return tags
 
 
 class ArenaEnv:
@@ -40,6 +103,8 @@ class ArenaEnv:
       see the current arena's boxes. Changing arenas rebuilds the MuJoCo model and data from the
       arena's task (the old ones are freed: the RSS stays flat over thousands of switches); a reset
       on the current arena rebuilds nothing.
+    * Every observation returned (reset and step) is recorded with the current arena in the family's
+      :func:`observation_tags` (a V^M valued later on stored observations reads the arena there).
     * Copy and pickle work as for the base env, the arena included.
     """
 
@@ -98,11 +163,13 @@ class ArenaEnv:
             raise
         obs, info = super().reset(options=options)
         info["arena"] = i
+        observation_tags(self.family).record(obs, i)
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
         info["arena"] = self.arena
+        observation_tags(self.family).record(obs, self.arena)
         return obs, reward, terminated, truncated, info
 
     # --- copy and pickle -----------------------------------------------------------------------------
