@@ -29,8 +29,14 @@ def _policy_kwargs(text: str) -> dict:
 
 def make_env(spec: CellSpec) -> gym.Env:
     """The training env of a cell, monitored and seeded; under ``td3_timeout = "truncation"`` (TD3) the
-    step limit ends as a truncation (TD3 then bootstraps it)."""
-    env = envs.make(spec.task)
+    step limit ends as a truncation (TD3 then bootstraps it). An arena family's cell: the family's env on
+    the first ``n_arenas`` arenas of its train split (``MBB/CarArena-v1``)."""
+    if spec.family is not None:
+        from mbb_suite.vi.arenas import arena_env
+
+        env = arena_env(spec.family, "train", spec.n_arenas)
+    else:
+        env = envs.make(spec.task)
     if spec.algo == "td3" and spec.options["td3_timeout"] == "truncation":
         env = TimeoutAsTruncation(env)
     env = Monitor(env, info_keywords=("event",))
@@ -93,11 +99,16 @@ def check_resume(spec: CellSpec) -> None:
 def load_vm(spec: CellSpec):
     """The cell's V^M (None for a baseline): an artifact discounted per backup instead of by gamma (the
     reference's, ``docs/design.md`` D6) only where the cell asked for it (the protocol's reference V^M,
-    or ``--vm``); clamped to the task's returns under ``vm_clip = "returns"``."""
+    or ``--vm``); clamped to the task's returns under ``vm_clip = "returns"``. An arena family's cell: the
+    per-arena VI grid at the cell's gamma (:class:`mbb_suite.value.arenas.ArenaValue`)."""
     if spec.vm_path is None:
         return None
     path = spec.vm_file or spec.vm_path   # a byte-identical copy where this node cannot read vm_path (Ray)
-    if spec.vm_discount_override:
+    if spec.vm_kind == "arena-grid":
+        from mbb_suite.value.arenas import ArenaValue
+
+        vm = ArenaValue(spec.family, gamma=spec.gamma)
+    elif spec.vm_discount_override:
         # its discount is per backup, not the RL gamma: used as it is at any gamma, as the reference did
         vm = value.load(path, task=spec.task, discount_override=True)
     else:

@@ -23,9 +23,28 @@ PROGRESS_FIELDS = ["timesteps", "episodes", "mean_return", "success_rate", "trap
                    "vm_updated", "eval_return", "eval_success", "wall_time"]
 
 
+EVAL_ARENAS = 100   # an arena family's cell is evaluated on the first this many arenas of the test split
+
+
+def evaluation_env(model, task: task_lib.Task):
+    """The env :func:`evaluate` runs: ``task``'s; for a model whose training env is an arena family's
+    (``MBB/CarArena-v1``: an arena family's cell), that family's held-out test split (its first
+    :data:`EVAL_ARENAS` arenas, one drawn per seeded episode)."""
+    from mbb_suite.envs.arenas import ArenaEnv
+
+    venv = getattr(model, "env", None)
+    inner = venv.envs[0].unwrapped if venv is not None and getattr(venv, "envs", None) else None
+    if isinstance(inner, ArenaEnv):
+        from mbb_suite.vi.arenas import arena_env
+
+        return arena_env(inner.family, "test", EVAL_ARENAS)
+    return envs.make(task)
+
+
 def evaluate(model, task: task_lib.Task, episodes: int, seed: int) -> tuple[float, float]:
-    """Mean return and success rate of the deterministic policy over seeded episodes."""
-    env = envs.make(task)
+    """Mean return and success rate of the deterministic policy over seeded episodes, on
+    :func:`evaluation_env` (an arena family's cell: its test arenas)."""
+    env = evaluation_env(model, task)
     returns, successes = [], []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)

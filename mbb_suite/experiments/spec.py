@@ -11,15 +11,24 @@ top) and read its fields; ``config.json`` records the spec (:meth:`CellSpec.to_c
 The folder of a cell (``docs/design.md``, "Cells"): ``<out>/<task folder>/<cell>/seed<k>`` with
 
 * task folder: the task's ``name``; ``<name>-set-<hash8>`` for a ``--set`` variant; ``<name>-<hash8>``
-  for a task file whose content differs from the registered task of the same name;
+  for a task file whose content differs from the registered task of the same name; for an arena
+  family's cell (``n_arenas``) ``<family>-n<N>`` (``<family>-<hash8>-n<N>`` for a family file whose
+  content differs from the shipped family of that name);
 * cell: ``<algo>-<variant>-lam<λ>`` + the protocol's suffix (``-paper``, ``-o<hash6>`` of the options
   that change the arm) + ``-vm<hash8>`` when the V^M is not the cell's default one (``--vm`` another
   artifact; the hash is the artifact's payload checksum) + ``-batched`` for the batched engine.
 
 The identity is a digest of the resolved task's content hash, the V^M file's sha256, the budget, the
 hyper-parameters of ``baselines/<algo>.yml`` with the cell's overrides and the resolved protocol
-options that can change the arm; options added after cells were archived (``protocol.LATER``) and the
-``sb3`` engine are left out at the value earlier runs had, so earlier cells keep their identities.
+options that can change the arm, and for an arena family's cell the family's content hash and
+``n_arenas``; options added after cells were archived (``protocol.LATER``) and the ``sb3`` engine are
+left out at the value earlier runs had, so earlier cells keep their identities.
+
+Arena families (``n_arenas``, docs/design.md D12): ``task`` names a family (``tasks/families/``); the
+cell trains on the first ``n_arenas`` accepted arenas of its train split (``MBB/CarArena-v1``), with
+the family's base task's hyper-parameters, and its MBB arm's V^M is the per-arena VI grid
+(:class:`mbb_suite.value.arenas.ArenaValue`: ``vm_kind = "arena-grid"``, ``vm_path`` the family file,
+``vm_sha256`` the family's content hash). Variants ``baseline`` and ``vi-fixed``, PPO only.
 """
 
 from __future__ import annotations
@@ -38,6 +47,7 @@ from mbb_suite.paths import data_dir
 from mbb_suite.rl import protocol as protocol_lib
 
 ENGINES = ("sb3", "batched")
+ARENA_VARIANTS = ("baseline", "vi-fixed")   # the variants of an arena family's cell
 
 
 class MissingArtifact(UserError, FileNotFoundError):
@@ -72,6 +82,7 @@ class RunConfig:
     protocol_options: dict = field(default_factory=dict)   # single options flipped on top of the protocol
     overrides: dict = field(default_factory=dict)   # extra hyper-parameters (tests, quick runs)
     engine: str = "sb3"                  # "sb3" (the reference implementation) or "batched" (D11)
+    n_arenas: int | None = None          # set: ``task`` is an arena family, trained on its first N train arenas
 
     def __post_init__(self) -> None:
         self.task_set = tuple(self.task_set)
@@ -97,6 +108,18 @@ class RunConfig:
         check_choice("--engine", self.engine, ENGINES)
         for k in self.snapshot_iterations:
             check_int("snapshot_iterations", k, 0)
+        check_int("--n-arenas", self.n_arenas, 1, optional=True)
+        if self.n_arenas is not None:
+            if self.algo != "ppo":
+                raise UserError(f"--algo {self.algo}: an arena family trains PPO only (an off-policy replay buffer "
+                                f"outlives the record of which arena its observations came from)")
+            if self.variant not in ARENA_VARIANTS:
+                raise UserError(f"--variant {self.variant}: an arena family's V^M is the per-arena VI grid, which is "
+                                f"not fine-tuned: expected one of {list(ARENA_VARIANTS)}")
+            if self.task_set:
+                raise UserError("--set: task overrides do not apply to an arena family (edit the family file)")
+            if self.vm:
+                raise UserError("--vm: an arena family's V^M is the per-arena VI grid; it takes no artifact")
         protocol_lib.check(self.protocol, self.protocol_options)
         if not isinstance(self.overrides, dict):
             raise UserError(f"overrides must be a dict of hyper-parameters, got {self.overrides!r}")
@@ -115,6 +138,8 @@ class RunConfig:
         """``<out>/<task>[set]/<algo>-<variant>-lam<λ>/seed<k>`` without resolving anything (for reports
         of cells that may not resolve, e.g. a broken task file)."""
         variant = f"[{' '.join(self.task_set)}]" if self.task_set else ""
+        if self.n_arenas is not None:
+            variant += f"-n{self.n_arenas}"
         lam = f"lam{self.lam:g}" if self.algo == "ppo" else "lam-"
         return f"{self.out}/{Path(self.task).stem}{variant}/{self.algo}-{self.variant}-{lam}/seed{self.seed}"
 
@@ -154,6 +179,9 @@ class CellSpec:
     # where this process reads the V^M when it cannot read ``vm_path`` (a Ray node without the driver's
     # disk: a copy of the same bytes, sha256 checked); never recorded, never compared
     vm_file: "str | None" = field(default=None, compare=False)
+    # an arena family's cell: the family (its ``hash`` is compared through ``identity``) and its train arenas
+    family: "families.Family | None" = field(default=None, compare=False)
+    n_arenas: "int | None" = None
 
     @property
     def algo(self) -> str:
@@ -195,7 +223,16 @@ class CellSpec:
                 "vm": ({"path": self.vm_path, "sha256": self.vm_sha256, "payload_sha256": self.vm_payload,
                         "kind": self.vm_kind, "found_by": self.vm_found_by,
                         "discount_override": self.vm_discount_override} if self.vm_path else None),
-                "folder": {"task": self.task_folder, "cell": self.cell}}
+                "folder": {"task": self.task_folder, "cell": self.cell},
+                **({"arenas": self.arenas_record} if self.family is not None else {})}
+
+    @property
+    def arenas_record(self) -> "dict | None":
+        """What an arena family's cell trains on (``config.json``'s ``arenas``; None for a task's cell)."""
+        if self.family is None:
+            return None
+        return {"family": self.family.name, "family_file": str(self.family.path), "family_hash": self.family.hash,
+                "split": "train", "n_arenas": self.n_arenas}
 
 
 # --- the resolver -----------------------------------------------------------------------------------
@@ -204,31 +241,60 @@ def resolve(cfg: RunConfig) -> CellSpec:
     """The :class:`CellSpec` of ``cfg``: the one place a cell is resolved (see the module docstring)."""
     cfg.validate()
     run = copy.deepcopy(cfg)
-    task = task_lib.load(run.task, run.task_set)
+    family = _family(run) if run.n_arenas is not None else None
+    task = family.base_task if family is not None else task_lib.load(run.task, run.task_set)
     env_id = _env_id(task)
     options = protocol_lib.resolve(run.protocol, run.protocol_options, task)
+    if family is not None:
+        options["vm_source"] = "suite"   # the per-arena grid: no reference V^M was recovered for an arena
     source = {**_yaml_hyperparameters(run.algo, env_id), **run.overrides}
     total = int(run.timesteps or source["n_timesteps"])
     applied = _applied(run, env_id, options, total)
-    vm_path, found_by = _vm_path(run, task, options, float(applied["gamma"]))
     vm_sha = vm_payload = vm_kind = None
     override = False
-    if vm_path is not None:
+    if family is not None:
+        vm_path, found_by = (str(family.path), "family") if run.variant != "baseline" else (None, None)
+        if vm_path is not None:
+            vm_sha = vm_payload = family.hash
+            vm_kind = "arena-grid"
+    else:
+        vm_path, found_by = _vm_path(run, task, options, float(applied["gamma"]))
+    if vm_path is not None and family is None:
         if not Path(vm_path).is_file():
             raise MissingArtifact(f"--vm: V^M artifact {vm_path} not found ({found_by}); build it with `mbb-suite fit` "
                             f"or pass --vm PATH")
         vm_sha, vm_payload = _sha256(vm_path), _payload(vm_path)
         vm_kind = "grid" if Path(vm_path).suffix == ".npz" else "network"
         override = found_by in ("--vm", "reference") and bool(_metadata(vm_path).get("discount_override"))
-    folder = task_folder(task)
+    folder = task_folder(task) if family is None else family_folder(family, run.n_arenas)
     cell = _cell_name(run, vm_payload, task, options, float(applied["gamma"]))
-    identity = identity_digest(task.hash, vm_sha, total, source, options, run.algo, run.variant, run.engine)
+    arenas = None if family is None else {"family_hash": family.hash, "n_arenas": run.n_arenas}
+    identity = identity_digest(task.hash, vm_sha, total, source, options, run.algo, run.variant, run.engine, arenas)
     return CellSpec(run=run, task=task, task_hash=task.hash, env_id=env_id, protocol=run.protocol, options=options,
                     source_hyperparameters=source, hyperparameters=applied, total_timesteps=total,
                     vm_path=vm_path, vm_sha256=vm_sha, vm_payload=vm_payload, vm_kind=vm_kind,
                     vm_found_by=found_by, vm_discount_override=override, engine=run.engine,
                     task_folder=folder, cell=cell, run_dir=Path(run.out) / folder / cell / f"seed{run.seed}",
-                    identity=identity)
+                    identity=identity, family=family, n_arenas=run.n_arenas)
+
+
+def _family(run: RunConfig):
+    """The arena family ``run.task`` names (:class:`UserError` naming ``--task`` when it is none)."""
+    from mbb_suite.task import families
+
+    try:
+        return families.load_family(run.task)
+    except task_lib.TaskError as exc:
+        raise UserError(f"--task {run.task!r} with --n-arenas: {exc}") from None
+
+
+def family_folder(family, n_arenas: int) -> str:
+    """An arena family's cell folder: ``<family>-n<N>``; ``<family>-<hash8>-n<N>`` for a family file whose
+    content differs from the shipped family of that name (or that ships none)."""
+    from mbb_suite.task import families
+
+    shipped = family.name in families.available_families() and families.load_family(family.name).hash == family.hash
+    return f"{family.name}-n{n_arenas}" if shipped else f"{family.name}-{family.hash[:8]}-n{n_arenas}"
 
 
 def from_config(config: dict, out: "str | None" = None) -> CellSpec:
@@ -284,13 +350,16 @@ def _default_payload(run: RunConfig, task, options, gamma) -> "str | None":
 
 
 def identity_digest(task_hash: str, vm_sha256: "str | None", total: int, hyper: dict, resolved: dict,
-                    algo: str, variant: str, engine: str = "sb3") -> str:
-    """The identity of a cell from the fields ``config.json`` records (see the module docstring)."""
+                    algo: str, variant: str, engine: str = "sb3", arenas: "dict | None" = None) -> str:
+    """The identity of a cell from the fields ``config.json`` records (see the module docstring);
+    ``arenas``: an arena family's cell's ``{"family_hash", "n_arenas"}``."""
     fields_ = {"task_hash": task_hash, "vm_sha256": vm_sha256 or "", "total_timesteps": int(total),
                "hyperparameters": hyper,
                "protocol": protocol_lib.identity_options(resolved, algo, variant)}
     if engine != "sb3":   # the engine added after SB3 cells were archived: theirs stay as they were
         fields_["engine"] = engine
+    if arenas is not None:
+        fields_["arenas"] = {"family_hash": arenas["family_hash"], "n_arenas": int(arenas["n_arenas"])}
     text = json.dumps(json.loads(json.dumps(fields_, default=str)), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -303,7 +372,8 @@ def recorded_identity_of(config: dict) -> str:
                            config.get("total_timesteps", 0),
                            config.get("source_hyperparameters", config.get("hyperparameters", {})),
                            (config.get("protocol") or {}).get("resolved", {}), run.get("algo", "ppo"),
-                           run.get("variant", "baseline"), config.get("engine", run.get("engine", "sb3")))
+                           run.get("variant", "baseline"), config.get("engine", run.get("engine", "sb3")),
+                           config.get("arenas"))
 
 
 def recorded_identity(run_dir: "str | Path") -> "str | None":
