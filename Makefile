@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1 ablations
+.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1 ablations arenas
 
 # Paper targets: `make fig2` runs the paper's budget (300K steps x 5 seeds) into results/;
 # QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
@@ -50,6 +50,15 @@ ablations: setup
 	$(VENV)/bin/mbb-suite ablations --results $(RESULTS) $(if $(QUICK),--quick) \
 		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
 		$(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
+
+# The arena-family experiment (issue 26, docs/tasks.md "Arena families"): PPO baseline and VI-fixed (lambda 0.95)
+# trained on 1, 10 and 100 train arenas of car_arenas, evaluated on 100 held-out test arenas; cells in
+# $(RESULTS)/arenas/, the figure, CSV and JSON in $(RESULTS)/figures/arenas.*; QUICK=1 a pipeline check. The batched
+# engine unless ENGINE=sb3, the paper protocol unless PROTOCOL=fair.
+arenas: setup
+	$(VENV)/bin/mbb-suite arenas-experiment --results $(RESULTS) $(if $(QUICK),--quick) \
+		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
+		$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
 
 # make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training.
 figures: setup

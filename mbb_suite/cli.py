@@ -184,7 +184,7 @@ LAZY_COMMANDS = {
               "train PPO/TD3 with or without V^M (one resumable cell)"),
     "eval": ("mbb_suite.experiments.evaluate", "add_eval_parser",
              "evaluate a policy (random, vi-greedy, mpc or a model.zip)"),
-    "ablations": ("mbb_suite.experiments.ablations", "add_ablations_parser",
+    "ablations": ("mbb_suite.experiments.ablations_archived", "add_ablations_parser",
                   "the ablation study: which setting causes the MBB effect (trains its cells, then writes the table and figure)"),
     "sweep": ("mbb_suite.experiments.sweep", "add_sweep_parser",
               "run a sweep file (tasks x algos x variants x lambdas x seeds)"),
@@ -210,6 +210,9 @@ LAZY_COMMANDS.update({
 LAZY_COMMANDS.update({
     "arenas": ("mbb_suite.vi.arenas_cli", "add_arenas_parser",
                "list (and precompute the V^M of) the arenas of a family's split"),
+    "arenas-experiment": ("mbb_suite.experiments.arenas", "add_arenas_experiment_parser",
+                          "PPO baseline vs VI-fixed trained on 1, 10, 100 arenas of a family, evaluated on "
+                          "held-out test arenas (make arenas)"),
 })
 
 
@@ -282,7 +285,7 @@ def build_parser(load: "set[str] | tuple[str, ...] | None" = None) -> argparse.A
     preflight.add_preflight_parser(sub)
     _add_lazy(sub, ("sweep", "ablations", "curves", "figure", "replay"), load)
     _add_lazy(sub, ("archive", "compare", "video"), load)
-    _add_lazy(sub, ("arenas",), load)
+    _add_lazy(sub, ("arenas", "arenas-experiment"), load)
     for name, command in sub.choices.items():   # every command that takes --task takes task variants too
         dests = {action.dest for action in command._actions}
         if "task" in dests and "set" not in dests and name != "demo":
