@@ -144,7 +144,8 @@ def test_compare_draws_both_bands_and_prints_both_finals(cells, tmp_path, capsys
 
     result = compare([own], "archive:car:ppo-baseline-lam1", tmp_path / "own.png")
     assert result["runs"]["success_rate"][0] == 0.5 and result["reference"]["seeds"] == 1
-    for against, message in (("ablations:Cfull:vi-fixed", "not supported yet"), ("fig4:car:vi-fixed", "figures table"),
+    for against, message in (("ablations:Cfull:vi-fixed", "no cell of item Cfull's vi-fixed arm"),
+                             ("fig4:car:vi-fixed", "figures table"),
                              ("archive:car:ppo", "several"), ("archive:car:td3", "no archived cell")):
         with pytest.raises(UserError, match=message):
             compare([own], against, tmp_path / "x.png")

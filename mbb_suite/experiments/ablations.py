@@ -20,7 +20,9 @@ the same as the run without it).
 
 Cells go to ``RESULTS/ablations/runs/`` (items with identical settings share them; an item with
 hyper-parameter ``overrides``, e.g. the A2C tuning's lr and gamma, has its own ``item-<name>/``
-folder; finished cells are skipped, killed ones resume, and so are cells a ledger holds unless ``--retrain``); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--report``
+folder; finished cells are skipped, killed ones resume, and so are cells a ledger holds unless ``--retrain``); the table to ``RESULTS/figures/ablations.{csv,md,png}``. ``--from-archive``
+writes the table from the archive's cells without training (:mod:`mbb_suite.experiments.ablations_archived`,
+which adds that flag to this command's parser: items not archived are listed as missing). ``--report``
 only reads what has finished (an item with missing seeds says so); seeds whose cells are gone are read
 from the per-seed ledger (:mod:`mbb_suite.experiments.ledger`) that every report rewrites. ``--quick``: one seed, 512 PPO
 steps in 256-step iterations (TD3: 1,000 steps, 256 of warm-up), into ``RESULTS/ablations/quick`` --

@@ -78,12 +78,14 @@ def _write_manifest(root: Path, manifest: dict) -> None:
 
 
 def set_figure(name: str, cells: "list[str]", rebuildable: bool, why: str = "",
-               root: "str | Path | None" = None) -> dict:
+               root: "str | Path | None" = None, items: "list[str] | None" = None) -> dict:
     """Record a figure in the manifest's ``figures`` table: the keys of its cells, whether it rebuilds
-    from the archive and, if not, why (``verify`` then checks its cells are present)."""
+    from the archive and, if not, why (``verify`` then checks its cells are present); ``items``: the
+    study items a study's table rebuilds (:mod:`mbb_suite.experiments.ablations_archived`)."""
     root = archive_root(root)
     manifest = read_manifest(root)
-    manifest["figures"][name] = {"cells": sorted(cells), "rebuildable": bool(rebuildable), "why": why}
+    manifest["figures"][name] = {"cells": sorted(cells), "rebuildable": bool(rebuildable), "why": why,
+                                 **({"items": sorted(items)} if items is not None else {})}
     _write_manifest(root, manifest)
     return manifest["figures"][name]
 

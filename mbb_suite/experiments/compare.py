@@ -2,10 +2,18 @@
 
 The reference is ``<figure>:<task folder>:<cell>``: the archived cells (:mod:`mbb_suite.experiments.archive`)
 whose manifest key is ``<task folder>/<cell>/seed*``, among the cells the manifest's ``figures`` table
-lists for ``<figure>`` (``archive`` instead of a figure name: any archived cell). ``<cell>`` is a cell
-folder's name (``ppo-vi-fixed-lam0.95-paper``) or its start without the algorithm
-(``vi-fixed-lam0.95`` matches ``ppo-vi-fixed-lam0.95-paper``); it must name one cell folder.
-``ablations:<item>:<arm>`` (the study's item -> cells mapping) is not supported yet.
+lists for ``<figure>``: every entry named ``<figure>`` or whose file stem is ``<figure>`` or starts with
+``<figure>_`` (``fig4`` reads ``docs/img/paper_v1/fig4``, ``fig4_batched``, ``fig4_car_batched``, …;
+``archive`` instead of a figure name: any archived cell). ``<cell>`` is a cell folder's name
+(``ppo-vi-fixed-lam0.95-paper``) or its start without the algorithm (``vi-fixed-lam0.95`` matches
+``ppo-vi-fixed-lam0.95-paper`` and ``ppo-vi-fixed-lam0.95-paper-batched``); it must name one cell folder.
+
+``ablations:<item>:<arm>`` is an arm of an item of the ablation study (``--study``, default
+``baselines/ablations.toml``; e.g. ``ablations:Cfull:vi-fixed``): its cells resolved as training
+resolves them, looked up in the archive by key and identity and, where not archived, among the finished
+study cells of ``--results DIR`` (:mod:`mbb_suite.experiments.ablations_archived`); the SB3 engine's
+cells where any is found, else the batched engine's (``ablations_batched:<item>:<arm>``: the batched
+engine's only); ``--quick``: the study's cells at its quick budget.
 
 A run is any folder with a ``progress.csv`` holding at least ``timesteps``, ``mean_return`` and
 ``success_rate`` (the suite's columns, ``runner.PROGRESS_FIELDS``; a folder without one: every
@@ -64,26 +72,47 @@ def user_runs(dirs) -> list[tuple[str, np.ndarray, dict]]:
     return runs
 
 
-def archived_runs(against: str, root=None) -> tuple[str, list[tuple[str, np.ndarray, dict]]]:
-    """``(cell folder key, runs)`` of the reference ``<figure>:<task folder>:<cell>`` (module docstring)."""
+STUDY_ENGINES = {"ablations": ("sb3", "batched"), "ablations_batched": ("batched",)}
+
+
+def figure_entries(figure: str, figures: dict) -> list[str]:
+    """The names of the manifest's ``figures`` entries that ``<figure>`` names (module docstring)."""
+    def stem(name):
+        return name.rsplit("/", 1)[-1]
+
+    exact = [n for n in figures if n == figure or stem(n) == figure]
+    return sorted(set(exact + [n for n in figures if stem(n).startswith(figure + "_")]))
+
+
+def archived_runs(against: str, root=None, results=None, study=None,
+                  quick: bool = False) -> tuple[str, list[tuple[str, np.ndarray, dict]]]:
+    """``(label, runs)`` of the reference ``<figure>:<task folder>:<cell>`` or ``ablations:<item>:<arm>``
+    (module docstring; ``results``, ``study``, ``quick``: a study item's results folder, study file and
+    the study's quick budget)."""
     from mbb_suite.experiments import archive
 
     parts = against.split(":")
     if len(parts) != 3 or not all(parts):
-        raise UserError(f"--against {against!r}: expected <figure>:<task folder>:<cell>, "
-                        f"e.g. fig4:car:vi-fixed-lam0.95")
+        raise UserError(f"--against {against!r}: expected <figure>:<task folder>:<cell> (e.g. "
+                        f"fig4:car:vi-fixed-lam0.95) or ablations:<item>:<arm> (e.g. ablations:Cfull:vi-fixed)")
     figure, task, cell = parts
-    if figure == "ablations":
-        raise UserError("--against ablations:<item>:<arm> is not supported yet; name the archived cell instead "
-                        "(archive:<task folder>:<cell>)")
+    if figure in STUDY_ENGINES:
+        from mbb_suite.experiments.ablations_archived import item_runs, study_file
+
+        label, found = item_runs(study_file(study), against, task, cell, STUDY_ENGINES[figure], results, root, quick)
+        return label, [(key, *read_rows(text, where)) for key, text, where in found]
+    if results is not None or study is not None or quick:
+        raise UserError("--results, --study and --quick name a study item's cells: only with --against "
+                        "ablations:<item>:<arm>")
     manifest = archive.read_manifest(root)
     entries = manifest["cells"]
     if figure not in ("archive", "*"):
-        if figure not in manifest["figures"]:
+        names = figure_entries(figure, manifest["figures"])
+        if not names:
             raise UserError(f"--against: the archive's figures table has no {figure!r} (has: "
                             f"{', '.join(sorted(manifest['figures'])) or 'none'}); archive:<task>:<cell> matches "
                             f"any archived cell")
-        listed = set(manifest["figures"][figure].get("cells", []))
+        listed = {k for n in names for k in manifest["figures"][n].get("cells", [])}
         entries = [e for e in entries if e["key"] in listed]
     entries = [e for e in entries if e["key"].split("/")[0] == task]
     folders = sorted({e["key"].rsplit("/", 1)[0] for e in entries})
@@ -171,17 +200,20 @@ def _finals(runs) -> dict:
     return out
 
 
-def compare(run_dirs, against: str, out: "str | Path", root=None) -> dict:
+def compare(run_dirs, against: str, out: "str | Path", root=None, results=None, study=None,
+            quick: bool = False) -> dict:
     """Plot the runs in ``run_dirs`` over the archived reference ``against``; returns the finals of both
-    sides (``{"reference": ..., "runs": ...}``, each ``{column: (iqm, low, high)}``) and the figure's path."""
+    sides (``{"reference": ..., "runs": ...}``, each ``{column: (iqm, low, high)}``) and the figure's path
+    (``results``, ``study``, ``quick``: where a study item's cells are read, :func:`archived_runs`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     mine = user_runs(run_dirs)
-    cell, reference = archived_runs(against, root)
-    sides = [(f"archived {cell} ({len(reference)} seed{'s' * (len(reference) > 1)})", reference, "tab:blue"),
+    cell, reference = archived_runs(against, root, results, study, quick)
+    name = cell if cell.startswith("study item") else f"archived {cell}"
+    sides = [(f"{name} ({len(reference)} seed{'s' * (len(reference) > 1)})", reference, "tab:blue"),
              (f"your runs ({len(mine)})", mine, "tab:orange")]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, column, title in zip(axes, REQUIRED[1:], ("average return (last 100 episodes)", "success rate")):
@@ -215,15 +247,22 @@ def add_compare_parser(subparsers) -> None:
                               description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="folders with a progress.csv (or with them below)")
     p.add_argument("--against", required=True, help="<figure>:<task folder>:<cell>, e.g. fig4:car:vi-fixed-lam0.95 "
-                                                    "(archive:<task>:<cell>: any archived cell)")
+                                                    "(archive:<task>:<cell>: any archived cell), or a study "
+                                                    "item's arm ablations:<item>:<arm>, e.g. ablations:Cfull:vi-fixed")
+    p.add_argument("--results", metavar="DIR", help="ablations:…: also read the finished study cells of DIR "
+                                                    "(DIR/ablations/runs) that the archive lacks")
+    p.add_argument("--study", metavar="FILE", help="ablations:…: the study file (default: baselines/ablations.toml)")
+    p.add_argument("--quick", action="store_true", help="ablations:…: the study's cells at its quick budget "
+                                                        "(`mbb-suite ablations --quick`)")
     p.add_argument("--out", default="compare.png", help="the figure (PNG)")
     p.add_argument("--root", help="archive folder (default: $MBB_ARCHIVE, else baselines/archive)")
     p.set_defaults(func=_run_compare)
 
 
 def _run_compare(args) -> int:
-    result = compare(args.runs, args.against, args.out, args.root)
-    print(f"archived {result['cell']}: {_text(result['reference'])}")
+    result = compare(args.runs, args.against, args.out, args.root, args.results, args.study, args.quick)
+    reference = result["cell"] if result["cell"].startswith("study item") else f"archived {result['cell']}"
+    print(f"{reference}: {_text(result['reference'])}")
     print(f"your runs: {_text(result['runs'])}")
     print(f"wrote {result['path']}")
     return 0
