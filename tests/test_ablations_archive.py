@@ -105,3 +105,19 @@ def test_the_study_is_registered_with_its_items(trained):
     assert entry["items"] == ["S"] and entry["rebuildable"] and len(entry["cells"]) == 2
     assert archive.read_manifest(root)["figures"]["ablations_quick"] == entry
     assert archive.verify(root) == []
+
+
+def test_the_committed_batched_table_rebuilds_from_the_shipped_archive(tmp_path):
+    """docs/img/ablations/ablations_batched.csv is the shipped archive's: Tfull's rows (its bootstrap
+    stream is its own, so the other items do not change them) rebuilt byte for byte."""
+    from mbb_suite.paths import data_dir
+
+    committed = data_dir("baselines").parent / "docs" / "img" / "ablations" / "ablations_batched.csv"
+    if not committed.is_file():
+        pytest.skip("no docs/ in this installation")
+    result = study_archive.rebuild(study_archive.study_file(), tmp_path, "batched", only=("Tfull",))
+    assert result["items"] == ["Tfull"] and not result["missing"]
+    lines = (tmp_path / "figures" / "ablations_batched.csv").read_text().splitlines()
+    shipped = committed.read_text().splitlines()
+    assert lines[0] == shipped[0] and len(lines) == 3
+    assert all(line in shipped for line in lines[1:])
