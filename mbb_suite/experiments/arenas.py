@@ -296,9 +296,13 @@ def aggregate(settings: Settings, specs: list, evaluations: list[dict]) -> list[
     return rows
 
 
-def plot(settings: Settings, rows: list[dict], out: Path, label: str) -> Path:
-    """Success (left) and return (right) against the number of train arenas: test arenas solid with
-    their CI band, train arenas dashed."""
+DODGE = {"baseline": 0.94, "vi-fixed": 1.06}   # the arms' points a little apart on the log x axis
+
+
+def plot(settings: Settings, rows: list[dict], out: Path, label: str, returns: tuple = (-400.0, 1000.0)) -> Path:
+    """Success (left) and return (right, on ``returns``, the task's range) against the number of train
+    arenas: test arenas solid with their CI band and bars, train arenas dashed; the two arms' points a
+    little apart (:data:`DODGE`) so that equal values stay visible."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,21 +319,23 @@ def plot(settings: Settings, rows: list[dict], out: Path, label: str) -> Path:
                              key=lambda r: r["n_train_arenas"])
                 if not sel:
                     continue
-                x = [r["n_train_arenas"] for r in sel]
-                y = [r["iqm"] for r in sel]
+                x = [r["n_train_arenas"] * DODGE[variant] for r in sel]
+                y = np.array([r["iqm"] for r in sel])
                 colour = COLOURS[variant]
                 ax.plot(x, y, style, marker="o" if split == "test" else "s", color=colour, lw=1.8 if split == "test" else 1.2,
+                        mfc=colour if split == "test" else "white",
                         label=f"{variant}, {'held-out test' if split == 'test' else 'its train'} arenas")
                 if split == "test":
-                    ax.fill_between(x, [r["ci_lo"] for r in sel], [r["ci_hi"] for r in sel], color=colour, alpha=0.18,
-                                    lw=0)
+                    lo, hi = np.array([r["ci_lo"] for r in sel]), np.array([r["ci_hi"] for r in sel])
+                    ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
+                    ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="none", ecolor=colour, capsize=3, lw=1)
         ax.set_xscale("log")
         ax.set_xticks(ns, [str(n) for n in ns])
         ax.minorticks_off()
         ax.set_xlabel("train arenas")
         ax.set_ylabel("success rate (goal reached)" if metric == "success" else "mean return")
-        if metric == "success":
-            ax.set_ylim(-0.03, 1.03)
+        low, high = (0.0, 1.0) if metric == "success" else returns
+        ax.set_ylim(low - 0.03 * (high - low), high + 0.03 * (high - low))
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7.5, loc="best")
     fig.suptitle(wrap_title(f"Arena families ({Path(settings.family).stem}): PPO baseline vs VI-fixed, trained on N arenas, "
@@ -366,7 +372,9 @@ def run(settings: Settings, workers: "int | None" = None, progress: bool = True)
     total = specs[0].total_timesteps
     label = settings.label(total)
     _write_csv(figures / f"{settings.stem}.csv", CSV_FIELDS, rows)
-    plot(settings, rows, figures / f"{settings.stem}.png", label)
+    from mbb_suite import value
+
+    plot(settings, rows, figures / f"{settings.stem}.png", label, value.return_range(specs[0].task))
     report = {"figure": settings.stem, "family": Path(settings.family).stem, "budget": label,
               "total_timesteps": total, "seeds": settings.seeds, "lam": settings.lam, "protocol": settings.protocol,
               "engine": settings.engine, "train_arenas": list(settings.train_arenas),
