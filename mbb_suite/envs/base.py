@@ -223,6 +223,8 @@ class MBBEnv(gym.Env):
         return self._observation(state), self._info(state, "none")
 
     def step(self, action):
+        if self._staged is not None:             # computed by mbb_suite.envs.vector.VectorEnv
+            return self._take_staged(action)
         if not self._started:
             raise RuntimeError("call reset() before step()")
         if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
@@ -237,8 +239,25 @@ class MBBEnv(gym.Env):
         # Documented convention: finite actions outside [-1, 1] are clipped, like any actuator limit.
         a0 = -1.0 if a0 < -1.0 else (1.0 if a0 > 1.0 else a0)
         a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)
-        self._set_controls(self._mid0 + self._half0 * a0, self._mid1 + self._half1 * a1)
+        collided = self._advance(self._mid0 + self._half0 * a0, self._mid1 + self._half1 * a1)
+        values = self._read_state()
+        u, v, angle = values[self._u_index], values[self._v_index], values[self._angle_index]
+        if not collided and self._inflated_hit is not None:
+            collided = self._inflated_hit(u, v)
+        event = self._resolve(u, v, angle, collided)
+        state = np.array(values)
+        if event != "none":
+            self._started = False
+            return self._observation(state, angle), self._rewards[event], True, False, self._info(state, event)
+        # the common case (no event): the reward 0 and info without lookups
+        return self._observation(state, angle), 0.0, False, False, {"state": state, "event": "none", "is_success": False}
 
+    def _advance(self, first: float, second: float) -> bool:
+        """The physics of one control step at the physical controls ``(first, second)`` (actuator
+        units, already clipped), counted in the step count: ``frame_skip`` physics steps, stopping at
+        the first substep whose start state touches a hazard. Returns whether the robot touched one
+        (during the step or at its end). Shared by :meth:`step` and ``VectorEnv.step``."""
+        self._set_controls(first, second)
         m, d, sensor, adr = self.model, self.data, self._sensordata, self._hazard_adr
         # Invariant: the position/velocity stages (incl. the hazard contact sensor) are computed at the
         # current state -- by reset's mj_forward or by the mj_step1 that ends every step -- so the first
@@ -252,20 +271,19 @@ class MBBEnv(gym.Env):
                 collided = True
                 break
         mujoco.mj_step1(m, d)                    # positions, contacts and sensors at the final state
-        collided = collided or sensor[adr] > 0
         self._steps += 1
+        return collided or sensor[adr] > 0
 
-        values = self._read_state()
-        u, v, angle = values[self._u_index], values[self._v_index], values[self._angle_index]
-        if not collided and self._inflated_hit is not None:
-            collided = self._inflated_hit(u, v)
-        event = self._resolve(u, v, angle, collided)
-        state = np.array(values)
-        if event != "none":
-            self._started = False
-            return self._observation(state, angle), self._rewards[event], True, False, self._info(state, event)
-        # the common case (no event): the reward 0 and info without lookups
-        return self._observation(state, angle), 0.0, False, False, {"state": state, "event": "none", "is_success": False}
+    _staged = None   # (action, result) staged by VectorEnv for the wrapper chain's next step call
+
+    def _take_staged(self, action):
+        """Return the result ``VectorEnv`` computed for this env's step (its wrappers call ``step``
+        with the action the vector was given: any other action is refused)."""
+        (expected, result), self._staged = self._staged, None
+        if action is not expected:
+            raise RuntimeError("a wrapper between VectorEnv and the env changed the action; "
+                               "VectorEnv batches only wrappers that pass actions through")
+        return result
 
     def render(self):
         if self.render_mode != "rgb_array":
