@@ -17,6 +17,7 @@ import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 
+from mbb_suite.envs.vector import VectorEnv
 from mbb_suite.rl.batched.bridge import SB3Bridge
 from mbb_suite.rl.batched.features import BatchedFeatures
 from mbb_suite.rl.batched.ghost import BatchedGhost
@@ -92,6 +93,7 @@ class BatchedPPO(SB3Bridge):
             raise ValueError(f"n_steps must be an int > 1 and batch_size an int > 0, got {n_steps!r}, {batch_size!r}")
         self.n = len(envs)
         self.envs, self.seeds = list(envs), [int(s) for s in seeds]
+        self.vec = VectorEnv(self.envs)   # steps the N envs together, as each would step alone
         self.variant, self.kl_stop, self.policy_loss, self.forced_reset = variant, kl_stop, policy_loss, forced_reset
         self.learning_rate = _constant(learning_rate, "learning_rate")
         self.clip_range = _constant(clip_range, "clip_range")
@@ -271,17 +273,19 @@ class BatchedPPO(SB3Bridge):
             observations[:, t], actions[:, t], means[:, t] = obs, a, mean.squeeze(1)
             starts[:, t] = self._last_episode_starts
             clipped = np.clip(a, low, high)
+            step_obs, step_rewards, terminated, truncated, infos = self.vec.step(clipped)
+            step_rewards, terminated, truncated = step_rewards.tolist(), terminated.tolist(), truncated.tolist()
             for k in range(n):
-                o, r, terminated, truncated, info = envs[k].step(clipped[k])
+                o, r = step_obs[k], step_rewards[k]   # Python floats and bools, as env.step returns them
                 step_reward[k] = r
                 self._ep_return[k] += r
                 self._ep_length[k] += 1
-                done = terminated or truncated
+                done = terminated[k] or truncated[k]
                 if done:
-                    if truncated and not terminated:
+                    if truncated[k] and not terminated[k]:
                         truncations.append((t, k, np.asarray(o, dtype=np.float32).copy()))
                     episodes[k].append({"r": round(self._ep_return[k], 6), "l": self._ep_length[k],
-                                        "event": info.get("event"), "timesteps": self.num_timesteps + t + 1})
+                                        "event": infos[k].get("event"), "timesteps": self.num_timesteps + t + 1})
                     self._ep_return[k], self._ep_length[k] = 0.0, 0
                     o, _ = envs[k].reset()
                 next_obs[k] = o
