@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from .cheetah import _cheetah_physics_loop, _make_half_cheetah
+from . import env_floor
 from .common import Loop, Options, _fmt_rate, _report_notes, _table, _verdict, benchmark, measure
 
 
@@ -15,6 +16,7 @@ from .common import Loop, Options, _fmt_rate, _report_notes, _table, _verdict, b
 # model (frame_skip x mj_step + one mj_multiRay): the env's Python costs at most 3/7 of its physics. The
 # earlier "car env >= 2 x HalfCheetah-v5" target is retired (D10): HalfCheetah-v5 is a reference number.
 ENV_TARGET_PHYSICS_RATIO = 0.7
+FLOOR_TASKS = ["car", "quadrotor", "trap_goal"]   # the v1 tasks: env_floor's loops
 
 
 def _env_loop(name: str, env, seed: int) -> Loop:
@@ -93,7 +95,7 @@ def _bench_env(opts: Options) -> dict:
     from mbb_suite import envs
 
     tasks = list(envs.ENV_IDS)
-    loops, keep = [], []
+    loops, keep, keep_floor = [], [], []
     for i, task in enumerate(tasks):
         seed = opts.seed + i
         raw = envs.make(task)
@@ -102,12 +104,20 @@ def _bench_env(opts: Options) -> dict:
         keep += [raw, wrapped, ref]
         loops += [_env_loop(f"{task}/unwrapped", raw, seed), _env_loop(f"{task}/gym.make", wrapped, seed),
                   _physics_loop(f"{task}/physics", ref, seed)]
+        if task in FLOOR_TASKS:   # the env floor: the batched rollout's env and a step's breakdown
+            loop, members = env_floor.batched_loop(f"{task}/batched x {env_floor.BATCH}", task, seed)
+            parts = envs.make(task)
+            keep_floor += [*members, parts]
+            loops += [loop, env_floor.mj_step_loop(f"{task}/mj_step only", parts, seed),
+                      env_floor.rays_loop(f"{task}/rays only", parts, seed)]
     cheetah, cheetah_note = _make_half_cheetah()
     if cheetah is not None:
         loops += [_env_loop("HalfCheetah-v5/gym.make", cheetah, opts.seed),
                   _cheetah_physics_loop("HalfCheetah-v5/physics", cheetah, opts.seed)]
 
     rates = measure(loops, opts)
+    for name in [k for k in rates if " x " in k]:   # the batched loop ran learner steps in vector steps
+        rates[name]["learner_steps_per_s_note"] = f"rates count learner steps ({env_floor.BATCH} per vector step)"
     best = {k: v["best"] for k, v in rates.items()}
 
     cheetah_rate = best.get("HalfCheetah-v5/gym.make")
@@ -140,6 +150,8 @@ def _bench_env(opts: Options) -> dict:
                      f"{1e6 * (1 / cheetah_rate - 1 / cp):.1f}",
                      f"{rates['HalfCheetah-v5/gym.make']['resets_per_1k']:.1f}", "1.00"])
     result["pass"] = all(r["pass"] for r in result["tasks"].values())
+    result["env_floor"] = env_floor.floor_report(FLOOR_TASKS, rates)
+    result["batched_env_ratio"] = max(r["batched_env_ratio"] for r in result["env_floor"].values())
     print(f"env steps/s, best of {opts.repeats} x ~{opts.seconds:g} s (random actions; resets on termination are "
           f"inside the timed loop, as in training; mujoco {mujoco.__version__}, gymnasium {gym.__version__})")
     print(_table(["env", "fskip", "step_ms", "unwrapped/s", "gym.make/s", "physics/s",
@@ -151,7 +163,8 @@ def _bench_env(opts: Options) -> dict:
     failed = [r["env_id"] for r in result["tasks"].values() if not r["pass"]]
     print(f"target env/physics >= {ENV_TARGET_PHYSICS_RATIO} for every task (unwrapped and gym.make): "
           + ("PASS" if not failed else f"MISS ({', '.join(failed)})"))
+    env_floor.print_floor(result["env_floor"])
     _report_notes(result, rates, cheetah_note)
-    for env in keep + ([cheetah] if cheetah is not None else []):
+    for env in keep + keep_floor + ([cheetah] if cheetah is not None else []):
         env.close()
     return result
