@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow demo bench clean figures fig2 fig3 fig4 fig5 fig6 fig7 table1 ablations arenas
+.PHONY: setup test test-slow demo bench clean strips figures fig2 fig3 fig4 fig5 fig6 fig7 table1 ablations arenas
 
 # Paper targets: `make fig2` runs the paper's budget (300K steps x 5 seeds) into results/;
 # QUICK=1 runs the same pipeline at a tiny budget into results/quick; TIMESTEPS=, SEEDS= and
@@ -63,6 +63,15 @@ arenas: setup
 # make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training.
 figures: setup
 	$(if $(filter archive,$(FROM)),$(VENV)/bin/mbb-suite figure all --from-archive $(FIGURE_ARGS),$(MAKE) fig2 table1 fig3 fig4 fig5 fig6 fig7)
+
+# make strips: the README's frame strips (docs/img/strips/<task>.png) of archived trained policies: 6 frames
+# of one deterministic episode (the episode seed the last field names; each one reaches the goal), no training.
+STRIPS = car:car__ppo-vi-fixed-lam0.95-paper-batched__seed0__47c360f0085f9d38:0 \
+	quadrotor:quadrotor__ppo-mpc-fixed-lam0.95-paper-batched__seed0__4814404d12d2dfe6:2 \
+	trap_goal:trap_goal__ppo-vi-fixed-lam0.95-paper-batched__seed4__19ad4a205c99654f:0
+strips: setup
+	$(foreach s,$(STRIPS),$(VENV)/bin/mbb-suite video --archive $(word 2,$(subst :, ,$(s))) --strip 6 --width 200 \
+		--height 200 --seed $(word 3,$(subst :, ,$(s))) --out docs/img/strips/$(word 1,$(subst :, ,$(s))).png &&) true
 
 bench: setup
 	$(PY) -m mbb_suite.bench

@@ -167,3 +167,28 @@ def test_video_and_replay_of_an_archived_cell(cells, tmp_path, capsys):
     rrd = tmp_path / "ep.rrd"
     assert cli.main(["replay", "--archive", cid, "--out", str(rrd)]) == 0
     assert rrd.stat().st_size > 0 and "values/vm" in capsys.readouterr().out
+
+
+def test_a_strip_of_frames_of_an_archived_cell(cells, tmp_path, capsys):
+    import numpy as np
+    from PIL import Image
+
+    from mbb_suite.viz.video import strip_image
+
+    cid = _ids(cells)["vi-fixed"]
+    png = tmp_path / "strip.png"
+    assert cli.main(["video", "--archive", cid, "--strip", "4", "--width", "32", "--height", "24",
+                     "--out", str(png)]) == 0
+    with Image.open(png) as image:
+        assert image.size == (4 * 32 + 3 * 2, 24) and image.mode == "RGB"
+    assert "(4 frames)" in capsys.readouterr().out
+    for args, message in ((["--strip", "4", "--out", str(tmp_path / "s.gif")], "--strip writes a .png"),
+                          (["--strip", "1", "--out", str(png)], "--strip"), (["--out", str(png)], ".gif or .mp4")):
+        assert cli.main(["video", "--archive", cid, "--width", "32", "--height", "24", *args]) == 2
+        assert message in capsys.readouterr().err
+    # evenly spaced from the first frame to the last; fewer frames than asked: all of them
+    frames = [np.full((2, 3, 3), k, dtype=np.uint8) for k in range(10)]
+    strip = strip_image(frames, 3)   # frames 0, 4 (4.5 rounded to even), 9, 3 pixels wide, 2-pixel gaps
+    assert strip.shape == (2, 3 * 3 + 2 * 2, 3) and strip[0, ::5, 0].tolist() == [0, 4, 9]
+    assert strip[0, [3, 4, 8, 9], 0].tolist() == [255] * 4
+    assert strip_image(frames[:2], 6).shape == (2, 2 * 3 + 2, 3)

@@ -3,8 +3,10 @@
 Each frame is MuJoCo's offscreen renderer (``mujoco.Renderer``, the env's :meth:`render_frame`, headless
 under ``MUJOCO_GL=egl``) after every ``--every``-th step; the policy is the run's deterministic one
 (``model.zip``). A ``.gif`` is written with Pillow, an ``.mp4`` (H.264) with imageio and the ffmpeg
-binary that ``imageio-ffmpeg`` ships: no system ffmpeg. ``--archive ID`` first rebuilds the archived
-cell in a temporary folder (:func:`mbb_suite.experiments.archive.materialised`).
+binary that ``imageio-ffmpeg`` ships: no system ffmpeg. ``--strip N --out x.png`` writes one PNG instead:
+N frames side by side (2-pixel white gaps), evenly spaced over the rendered frames from the first (the
+reset) to the last (the episode's end), the README's picture of a trained policy. ``--archive ID``
+first rebuilds the archived cell in a temporary folder (:func:`mbb_suite.experiments.archive.materialised`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import numpy as np
 from mbb_suite.io.checks import UserError, check_int
 
 FORMATS = (".gif", ".mp4")
+STRIP_GAP = 2        # white pixels between the frames of a strip
+MAX_STRIP = 32
 
 
 def episode_frames(run_dir: "str | Path", episodes: int = 1, seed: int = 0, width: int = 480, height: int = 480,
@@ -73,16 +77,51 @@ def write_video(frames: list[np.ndarray], out: "str | Path", fps: float) -> Path
     return out
 
 
+def strip_image(frames: list[np.ndarray], n: int, gap: int = STRIP_GAP) -> np.ndarray:
+    """``n`` of ``frames`` side by side (``gap`` white columns between them), evenly spaced from the first
+    frame to the last (all of them where there are fewer than ``n``)."""
+    check_int("--strip", n, 2, MAX_STRIP)
+    if not frames:
+        raise UserError("no frames to write")
+    picked = [frames[i] for i in sorted(set(np.linspace(0, len(frames) - 1, n).round().astype(int).tolist()))]
+    height = picked[0].shape[0]
+    white = np.full((height, gap, 3), 255, dtype=np.uint8)
+    parts = []
+    for k, frame in enumerate(picked):
+        parts += ([white] if k else []) + [np.asarray(frame, dtype=np.uint8)[..., :3]]
+    return np.concatenate(parts, axis=1)
+
+
+def write_strip(frames: list[np.ndarray], out: "str | Path", n: int) -> Path:
+    """:func:`strip_image` of ``frames`` as a PNG (Pillow)."""
+    from PIL import Image
+
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise UserError(f"--out {out}: --strip writes a .png file")
+    image = strip_image(frames, n)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(out, optimize=True)
+    return out
+
+
 def record_video(run_dir: "str | Path", out: "str | Path", episodes: int = 1, seed: int = 0, width: int = 480,
-                 height: int = 480, every: int = 1) -> dict:
-    """Render ``episodes`` of the run in ``run_dir`` into ``out`` (``.gif`` or ``.mp4``); returns a summary."""
+                 height: int = 480, every: int = 1, strip: "int | None" = None) -> dict:
+    """Render ``episodes`` of the run in ``run_dir`` into ``out`` (``.gif`` or ``.mp4``; ``strip``: ``strip``
+    frames side by side in a ``.png``, :func:`strip_image`); returns a summary."""
     check_int("--episodes", episodes, 1)
     check_int("--every", every, 1)
     check_int("--width", width, 16, 4096)
     check_int("--height", height, 16, 4096)
-    if Path(out).suffix.lower() not in FORMATS:
-        raise UserError(f"--out {out}: expected a .gif or .mp4 file")
+    if strip is not None:
+        check_int("--strip", strip, 2, MAX_STRIP)
+        if Path(out).suffix.lower() != ".png":
+            raise UserError(f"--out {out}: --strip writes a .png file")
+    elif Path(out).suffix.lower() not in FORMATS:
+        raise UserError(f"--out {out}: expected a .gif or .mp4 file (or --strip N with a .png)")
     frames, summary = episode_frames(run_dir, episodes, seed, width, height, every)
+    if strip is not None:
+        return {**summary, "path": str(write_strip(frames, out, strip)), "frames": min(strip, len(frames))}
     path = write_video(frames, out, summary["fps"] / every)
     return {**summary, "path": str(path), "frames": len(frames)}
 
@@ -93,7 +132,9 @@ def add_video_parser(subparsers) -> None:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--run", help="a training run folder (results/<task>/<cell>/seed<k>)")
     source.add_argument("--archive", metavar="ID", help="an archived cell (`mbb-suite archive list`)")
-    p.add_argument("--out", required=True, help="output .mp4 or .gif")
+    p.add_argument("--out", required=True, help="output .mp4 or .gif (.png with --strip)")
+    p.add_argument("--strip", type=int, metavar="N", help=f"write N frames (2-{MAX_STRIP}) side by side into a .png, "
+                                                          "evenly spaced from the reset to the episode's end")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="episode k resets with seed + k")
     p.add_argument("--every", type=int, default=1, help="keep every N-th step's frame (smaller files)")
@@ -105,7 +146,8 @@ def add_video_parser(subparsers) -> None:
 
 def _run_video(args) -> int:
     def run(folder):
-        return record_video(folder, args.out, args.episodes, args.seed, args.width, args.height, args.every)
+        return record_video(folder, args.out, args.episodes, args.seed, args.width, args.height, args.every,
+                            args.strip)
 
     if args.archive:
         from mbb_suite.experiments.archive import materialised
