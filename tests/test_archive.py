@@ -192,3 +192,23 @@ def test_a_strip_of_frames_of_an_archived_cell(cells, tmp_path, capsys):
     assert strip.shape == (2, 3 * 3 + 2 * 2, 3) and strip[0, ::5, 0].tolist() == [0, 4, 9]
     assert strip[0, [3, 4, 8, 9], 0].tolist() == [255] * 4
     assert strip_image(frames[:2], 6).shape == (2, 2 * 3 + 2, 3)
+
+
+def test_every_archived_file_ships_with_an_installed_package():
+    """pyproject's data-files put every file of baselines/archive/ under <prefix>/share/mbb-suite/ at the
+    same place (where mbb_suite.paths.data_dir finds it in a non-editable install)."""
+    import fnmatch
+    import tomllib
+
+    from mbb_suite.paths import data_dir
+
+    repo = data_dir("baselines").parent
+    if not (repo / "pyproject.toml").is_file():
+        pytest.skip("an installed package: no pyproject.toml")
+    rules = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
+    files = sorted(p for p in (repo / "baselines" / "archive").rglob("*") if p.is_file())
+    assert any(p.suffix == ".npz" for p in files) and any(p.name == "manifest.json" for p in files)
+    for path in files:
+        rel = path.relative_to(repo).as_posix()
+        dest = f"share/mbb-suite/{path.parent.relative_to(repo).as_posix()}"
+        assert any(fnmatch.fnmatch(rel, pattern) for pattern in rules.get(dest, [])), f"{rel} does not ship to {dest}"
