@@ -65,13 +65,12 @@ figures: setup
 	$(if $(filter archive,$(FROM)),$(VENV)/bin/mbb-suite figure all --from-archive $(FIGURE_ARGS),$(MAKE) fig2 table1 fig3 fig4 fig5 fig6 fig7)
 
 # make strips: the README's frame strips (docs/img/strips/<task>.png) of archived trained policies: 6 frames
-# of one deterministic episode (the episode seed the last field names; each one reaches the goal), no training.
-STRIPS = car:car__ppo-vi-fixed-lam0.95-paper-batched__seed0__47c360f0085f9d38:0 \
-	quadrotor:quadrotor__ppo-mpc-fixed-lam0.95-paper-batched__seed0__4814404d12d2dfe6:2 \
-	trap_goal:trap_goal__ppo-vi-fixed-lam0.95-paper-batched__seed4__19ad4a205c99654f:0
+# of one deterministic episode (--seed: its episode seed; each one reaches the goal), no training.
+STRIP = $(VENV)/bin/mbb-suite video --strip 6 --width 200 --height 200
 strips: setup
-	$(foreach s,$(STRIPS),$(VENV)/bin/mbb-suite video --archive $(word 2,$(subst :, ,$(s))) --strip 6 --width 200 \
-		--height 200 --seed $(word 3,$(subst :, ,$(s))) --out docs/img/strips/$(word 1,$(subst :, ,$(s))).png &&) true
+	$(STRIP) --archive car__ppo-vi-fixed-lam0.95-paper-batched__seed0__47c360f0085f9d38 --seed 0 --out docs/img/strips/car.png
+	$(STRIP) --archive quadrotor__ppo-mpc-fixed-lam0.95-paper-batched__seed0__4814404d12d2dfe6 --seed 2 --out docs/img/strips/quadrotor.png
+	$(STRIP) --archive trap_goal__ppo-vi-fixed-lam0.95-paper-batched__seed4__19ad4a205c99654f --seed 0 --out docs/img/strips/trap_goal.png
 
 bench: setup
 	$(PY) -m mbb_suite.bench
