@@ -14,7 +14,7 @@ export MUJOCO_GL ?= egl
 # into RESULTS/figures/NAME_TASKS.* (e.g. fig4_car.png): the whole figure is not overwritten.
 # OPTIONS="forced_reset=fresh" (space-separated KEY=VALUE) flips protocol options on top of PROTOCOL, into
 # NAME[_TASKS]_KEY-VALUE.* (e.g. fig4_car_forced_reset-fresh.png). ENGINE=batched trains each arm's PPO seeds
-# as one batch per worker (BATCH= seeds at most, default 10; TD3 and fig6 stay on SB3), into NAME_..._batched.*.
+# as one batch per worker (PPO and TD3; BATCH= seeds at most, default 10; fig6 stays on SB3), into NAME_..._batched.*.
 RESULTS ?= $(if $(QUICK),results/quick,results)
 FIGURE_ARGS = --results $(RESULTS) $(if $(QUICK),--quick) $(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) \
 	$(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \

@@ -335,9 +335,15 @@ def test_engine_benchmark_reports_the_ratio(monkeypatch):
 
     cell = engine_bench._sb3_cell
     monkeypatch.setattr(engine_bench, "ENGINE_LEARNERS", 2)
-    monkeypatch.setattr(engine_bench, "_sb3_cell", lambda variant, seed: cell(variant, seed, n_steps=64))
+    monkeypatch.setattr(engine_bench, "_sb3_cell", lambda variant, seed, algo="ppo", **kw: cell(
+        variant, seed, algo, **({"n_steps": 64} if algo == "ppo" else {"batch_size": 16}), **kw))
+    for name, value in (("TD3_LEARNERS", 2), ("TD3_STEPS", 8), ("TD3_STARTS", 32)):
+        monkeypatch.setattr(engine_bench, name, value)
     assert "engine" in bench.BENCHMARKS
     out = bench.BENCHMARKS["engine"].fn(bench.Options(repeats=1))
+    assert out["td3_throughput_ratio"] == min(arm["ratio"] for arm in out["td3"]["arms"].values()) > 0
+    assert set(out["td3"]["arms"]) == {"vi-fixed", "baseline"} and out["td3"]["learners"] == 2
+    assert all(arm["update_gflops"] > 0 and arm["matmul_gflops"] > 0 for arm in out["td3"]["arms"].values())
     assert set(out["arms"]) == {"vi-fixed", "baseline"}
     assert out["ppo_throughput_ratio"] == min(arm["ratio"] for arm in out["arms"].values()) > 0
     assert out["arms"]["baseline"]["n_steps"] == 64 and out["learners"] == 2

@@ -143,3 +143,70 @@ def test_snapshots_and_recordings_at_the_sb3_paths_iterations(tmp_path):
     d = spec.run_dir
     assert (d / "snapshots" / "iter001.zip").is_file()
     assert sorted(p.name for p in (d / "replay").glob("iter*.npz")) == ["iter000.npz", "iter002.npz", "iter003.npz"]
+
+
+TD3_QUICK = {"learning_starts": 900, "batch_size": 32}
+
+
+def _td3_cfg(out, seed=0, **kw):
+    return _cfg(out, seed, **{"algo": "td3", "lam": 1.0, "timesteps": 2000, "eval_every": 1000,
+                              "checkpoint_every": 1000, "overrides": dict(TD3_QUICK), **kw})
+
+
+def test_batched_td3_cells_write_the_sb3_folders_and_follow_the_sb3_cell(tmp_path):
+    """TD3 through the batched engine: the SB3 runner's rows (every 1000 steps, evaluations), a loadable
+    model.zip, DONE, no checkpoint left; the first row (100 updates in) that of the SB3 cell of its seed.
+    (Later rows drift apart: TD3 updates at every step with Adam's eps = 1e-8, and the ~1e-9 weight
+    differences of the stacked kernels grow into other actions within a few hundred updates.)"""
+    from mbb_suite.rl import MBBTD3
+
+    specs = [resolve(_td3_cfg(tmp_path, seed)) for seed in (0, 1)]
+    assert specs[0].run_dir.parent.name.endswith("-batched") and specs[0].algo == "td3"
+    batched.train_batch(specs, progress="none")
+    d = specs[0].run_dir
+    for name in ("config.json", "progress.csv", "model.zip", "DONE"):
+        assert (d / name).is_file()
+    assert not (d / "checkpoint.zip").exists() and not (d / batched.REPLAY_STATE).exists()
+    rows = _rows(d)
+    assert [int(r["timesteps"]) for r in rows] == [1000, 2000] and all(r["eval_return"] != "" for r in rows)
+    model = MBBTD3.load(d / "model.zip", device="cpu")
+    assert model.num_timesteps == 2000 and model._n_updates == 2000 - TD3_QUICK["learning_starts"]
+    a, b = _rows(runner.train(_td3_cfg(tmp_path, 0, engine="sb3"), progress="none"))[0], rows[0]
+    assert a["timesteps"] == b["timesteps"] and a["episodes"] == b["episodes"]
+    for key in ("mean_return", "success_rate", "eval_return"):
+        assert (a[key] == b[key]) or abs(float(a[key]) - float(b[key])) <= 1e-3 * max(1.0, abs(float(a[key])))
+
+
+def test_a_stopped_td3_batch_resumes_with_its_replay_buffer(tmp_path, monkeypatch):
+    """Stopped after its checkpoint at 1000 steps, a TD3 batch resumes there with each learner's buffer
+    and streams (replay.npz), and ends with the rows and weights of an uninterrupted batch."""
+    from mbb_suite.rl import MBBTD3
+
+    whole = [resolve(_td3_cfg(tmp_path / "whole", seed)) for seed in (0, 1)]
+    batched.train_batch(whole, progress="none")
+    specs = [resolve(_td3_cfg(tmp_path / "stopped", seed)) for seed in (0, 1)]
+    original = batched._append
+    calls = {"n": 0}
+
+    def stop_after_the_first_rows(path, fields, row):
+        original(path, fields, row)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            STOP.set()
+
+    monkeypatch.setattr(batched, "_append", stop_after_the_first_rows)
+    try:
+        with pytest.raises(Interrupted, match="checkpointed"):
+            batched.train_batch(specs, progress="none")
+    finally:
+        STOP.clear()
+    assert all((s.run_dir / batched.REPLAY_STATE).exists() for s in specs)
+    monkeypatch.setattr(batched, "_append", original)
+    batched.train_batch(specs, progress="none")
+    for a, b in zip(whole, specs):
+        assert [r["timesteps"] for r in _rows(a.run_dir)] == [r["timesteps"] for r in _rows(b.run_dir)]
+        wa = MBBTD3.load(a.run_dir / "model.zip", device="cpu").actor.state_dict()
+        wb = MBBTD3.load(b.run_dir / "model.zip", device="cpu").actor.state_dict()
+        # the resumed episode restarts from the seeded reset (as an SB3 TD3 resume): training goes on
+        # from the same buffer and streams but not the same env state, so the weights differ a little
+        assert max(float((wa[k] - wb[k]).abs().max()) for k in wa) < 0.5

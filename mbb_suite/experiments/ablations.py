@@ -220,7 +220,7 @@ def _own_folder(item: Item, variant: str) -> bool:
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
           seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None, engine: str = "sb3") -> dict:
     """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items; ``engine``:
-    ``batched`` for the PPO groups, TD3 stays on SB3): every cell resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
+    ``batched``: PPO and TD3 groups alike): every cell resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
     from mbb_suite.experiments.spec import RunConfig, resolve
 
     resolved: dict = {}
@@ -248,7 +248,7 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
                            eval_every=study.eval_every, eval_episodes=1,
                            ghost_critic=study.ghost_critic, protocol=item.protocol,
                            protocol_options=dict(item.options), overrides=dict(overrides),
-                           engine=engine if group.algo == "ppo" else "sb3")
+                           engine=engine)
                       for seed in chosen_seeds]
             for variant in group.variants}
     return table
@@ -441,7 +441,7 @@ def add_ablations_parser(subparsers) -> None:
     p.add_argument("--seeds", type=int, help="the first N seeds of the study")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--engine", choices=["sb3", "batched"], default="sb3",
-                   help="sb3 (default) | batched: each arm's PPO seeds as one batch (the TD3 group stays sb3)")
+                   help="sb3 (default) | batched: each arm's seeds as one batch (PPO and TD3)")
     p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
     p.add_argument("--report", action="store_true", help="only write the table from the finished cells")
     p.add_argument("--ledger", action="append", default=[], metavar="FILE",

@@ -59,8 +59,8 @@ def check_batch(specs: "list[CellSpec]") -> None:
     for spec in specs:
         if spec.engine != "batched":
             raise UserError(f"{spec.run_dir}: engine {spec.engine!r}: train_batch trains --engine batched cells")
-        if spec.algo != "ppo":
-            raise UserError(f"{spec.run_dir}: --engine batched trains PPO (TD3 cells: --engine sb3)")
+        if spec.algo not in ("ppo", "td3"):
+            raise UserError(f"{spec.run_dir}: --engine batched trains PPO and TD3, not {spec.algo!r}")
         run = spec.run
         if run.gradient_probe:
             raise UserError(f"{spec.run_dir}: gradient_probe is SB3-only (fig6): train this cell with --engine sb3")
@@ -112,8 +112,9 @@ def train_batch(specs: "list[CellSpec]", progress: "str | bool | None" = None) -
                     results[spec.run_dir] = False
                 else:
                     live.append(spec)
+            train = _train_td3_locked if live and live[0].algo == "td3" else _train_locked
             for group in _by_resume_point(live):
-                _train_locked(group, "none" if mode == "none" else "lines")
+                train(group, "none" if mode == "none" else "lines")
                 results.update({s.run_dir: True for s in group})
     return [(s.run_dir, results[s.run_dir]) for s in specs]
 
@@ -129,13 +130,13 @@ class _Learner:
     def __init__(self, spec: CellSpec):
         from mbb_suite.experiments.cellfiles import (CHECKPOINT, PREVIOUS_CHECKPOINT, _truncate_progress,
                                                   load_checkpoint)
-        from mbb_suite.rl import MBBPPO
+        from mbb_suite.rl import MBBPPO, MBBTD3
 
         self.spec, self.dir = spec, spec.run_dir
         env = make_env(spec)
         if any((self.dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
             check_resume(spec)
-        model, source = load_checkpoint(MBBPPO, self.dir, env)
+        model, source = load_checkpoint(MBBPPO if spec.algo == "ppo" else MBBTD3, self.dir, env)
         self.episodes, wall = 0, 0.0
         if model is not None:
             self.episodes, wall = _truncate_progress(self.dir / "progress.csv", model.num_timesteps)
@@ -232,6 +233,92 @@ def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
             (lr.dir / file).unlink(missing_ok=True)
 
 
+REPLAY_STATE = "replay.npz"   # a batched TD3 cell's replay buffer and random streams at its checkpoint
+TD3_ROW_EVERY = 1000          # steps between progress rows (the SB3 runner's TD3 rows)
+
+
+def _train_td3_locked(specs: "list[CellSpec]", mode: str) -> None:
+    """The TD3 cells of one arm in lockstep (:class:`mbb_suite.rl.batched.td3.BatchedTD3`), writing what the
+    SB3 runner's TD3 cells write: a row every 1000 steps (after the step, before its update and before its
+    finished episodes join the window, as SB3's callback sees them), evaluations every ``eval_every``,
+    checkpoints every ``checkpoint_every`` steps -- ``checkpoint.zip`` and, unlike the SB3 path, the replay
+    buffer and random streams (``replay.npz``, plain arrays), so a resumed learner goes on with its buffer
+    (a checkpoint whose ``replay.npz`` is missing or from other steps resumes with an empty buffer, as SB3
+    cells do, and says so) -- and ``model.zip`` + ``DONE`` at the end."""
+    from mbb_suite.experiments.cellfiles import CHECKPOINT, PREVIOUS_CHECKPOINT, evaluate, save_checkpoint, save_model
+    from mbb_suite.io.atomic import atomic_path
+    from mbb_suite.rl.batched.td3 import BatchedTD3
+
+    learners = [_Learner(spec) for spec in specs]
+    engine = BatchedTD3.from_sb3([lr.model for lr in learners])
+    for k, lr in enumerate(learners):
+        path = lr.dir / REPLAY_STATE
+        if engine.num_timesteps == 0:
+            continue
+        state = dict(np.load(path)) if path.exists() else None
+        if state is not None and int(state["timesteps"]) == engine.num_timesteps:
+            engine.load_buffer_state(k, state)
+        else:
+            print(f"{lr.dir}: no replay buffer saved at {engine.num_timesteps} steps: resuming with an empty one "
+                  f"(as an SB3 TD3 cell)", flush=True)
+    first, total, run = specs[0], specs[0].total_timesteps, specs[0].run
+    t = engine.num_timesteps
+    next_row = (t // TD3_ROW_EVERY + 1) * TD3_ROW_EVERY
+    next_eval = (t // run.eval_every + 1) * run.eval_every
+    next_ckpt = (t // run.checkpoint_every + 1) * run.checkpoint_every
+    session_start, session_steps = time.time(), t
+    name = f"{first.task.name} {first.cell} seeds {','.join(str(s.seed) for s in specs)}"
+
+    def checkpoint() -> None:
+        for k, lr in enumerate(learners):
+            with atomic_path(lr.dir / REPLAY_STATE) as tmp, tmp.open("wb") as fh:
+                np.savez(fh, **engine.buffer_state(k))
+            save_checkpoint(engine.export_sb3(k, lr.model), lr.dir)
+
+    while engine.num_timesteps < total:
+        if STOP.is_set():
+            if engine.num_timesteps > session_steps:
+                checkpoint()
+            raise Interrupted(f"{first.run_dir.parent}: batch stopped ({stop_reason() or 'on request'}) at "
+                              f"{engine.num_timesteps} steps, every learner checkpointed; rerun to resume")
+        engine.collect_step()
+        t = engine.num_timesteps
+        if t >= next_row:
+            next_row += TD3_ROW_EVERY
+            evaluating = t >= next_eval
+            if evaluating:
+                next_eval += run.eval_every
+            for k, lr in enumerate(learners):
+                lr.episodes += len(engine.episodes[k])
+                row = _row(t, lr, [], successes=True)
+                if evaluating:
+                    model = engine.export_sb3(k, lr.model)
+                    row["eval_return"], row["eval_success"] = evaluate(model, lr.spec.task, run.eval_episodes,
+                                                                       seed=10_000 + lr.spec.seed * 100)
+                _append(lr.dir / "progress.csv", None, row)
+                lr.window.extend(engine.episodes[k])
+                engine.episodes[k].clear()
+            if mode == "lines":
+                _report(name, t, total, session_start, session_steps, learners)
+        else:
+            for k, lr in enumerate(learners):
+                lr.episodes += len(engine.episodes[k])
+                lr.window.extend(engine.episodes[k])
+                engine.episodes[k].clear()
+        if t > engine.learning_starts:
+            engine.train(engine.gradient_steps)
+        if t >= next_ckpt and t < total:
+            while next_ckpt <= t:
+                next_ckpt += run.checkpoint_every
+            checkpoint()
+    for k, lr in enumerate(learners):
+        model = engine.export_sb3(k, lr.model)
+        save_model(model, lr.dir / "model.zip")
+        write_text(lr.dir / "DONE", f"{model.num_timesteps}\n")
+        for file in (CHECKPOINT, PREVIOUS_CHECKPOINT, REPLAY_STATE):
+            (lr.dir / file).unlink(missing_ok=True)
+
+
 def _at_rollout_start(engine, learners: list, run) -> None:
     """The SB3 callback's ``_on_rollout_start``: a policy snapshot after the asked iterations, a Rerun
     recording every ``replay_every`` iterations (iteration = updates done so far)."""
@@ -255,11 +342,12 @@ def _record(engine, k: int, lr: "_Learner", run, iteration: int) -> None:
                            seed=20_000 + lr.spec.seed * 100)
 
 
-def _row(t: int, lr: _Learner, vm_updates: list) -> dict:
-    """A progress row as the SB3 callback writes it (success = the goal event, SB3's ``is_success``)."""
+def _row(t: int, lr: _Learner, vm_updates: list, successes: bool = False) -> dict:
+    """A progress row as the SB3 callback writes it (success = the goal event, SB3's ``is_success``; with
+    ``successes``, the episodes' own ``is_success``, SB3's success buffer)."""
     infos = list(lr.window)
-    return progress_row(t, lr.episodes, infos, [e.get("event") == "goal" for e in infos], vm_updates,
-                        time.time() - lr.start)
+    flags = [bool(e.get("is_success")) for e in infos] if successes else [e.get("event") == "goal" for e in infos]
+    return progress_row(t, lr.episodes, infos, flags, vm_updates, time.time() - lr.start)
 
 
 def _append(path: Path, fields: list, row: dict) -> None:

@@ -86,8 +86,8 @@ class Sweep:
                                                    protocol=self.protocol,
                                                    protocol_options=dict(self.protocol_options),
                                                    overrides=dict(self.overrides.get(algo, {})),
-                                                   engine=self.engine if algo == "ppo" and not self.gradient_probe
-                                                   else "sb3"))   # TD3 and the gradient probe: SB3 only
+                                                   engine=self.engine if not self.gradient_probe
+                                                   else "sb3"))   # the gradient probe (fig6): SB3 only
         return cells
 
 
@@ -456,7 +456,7 @@ def add_sweep_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--out", help="results folder (default: the file's `out`, else results/)")
     p.add_argument("--engine", choices=["sb3", "batched"], help="override the file's engine (default: its `engine`, "
-                   "else sb3); batched: each arm's PPO seeds train as one batch per worker (TD3 stays sb3)")
+                   "else sb3); batched: each arm's seeds (PPO or TD3) train as one batch per worker (fig6's gradient probe stays sb3)")
     p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
     p.set_defaults(func=_run_sweep_cli)
 

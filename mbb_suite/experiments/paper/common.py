@@ -31,7 +31,7 @@ class Budget:
     tasks: tuple = ()            # only these of a target's tasks (its panels), e.g. ("car",); () = all
     options: tuple = ()          # protocol options flipped on top of the protocol, e.g. {"forced_reset": "fresh"}
                                  # (a dict or (key, value) pairs; kept sorted)
-    engine: str = "sb3"          # "batched": the PPO cells train as batches of seeds (D11; TD3, fig6: SB3)
+    engine: str = "sb3"          # "batched": the cells train as batches of seeds (D11; PPO and TD3; fig6: SB3)
     batch: int = 10              # at most this many seeds per batch
 
     def __post_init__(self) -> None:

@@ -22,7 +22,8 @@ from mbb_suite.rl.batched.bridge import SB3Bridge
 from mbb_suite.rl.batched.features import BatchedFeatures
 from mbb_suite.rl.batched.ghost import BatchedGhost
 from mbb_suite.rl.batched.rollout import Rollout, advantages as compute_advantages, normal_kl, normal_log_prob
-from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, clip_global, clip_per_tensor, mlp
+from mbb_suite.rl.batched.stacked import (ACTIVATIONS, BatchedAdam, FlatParams, clip_global, clip_per_tensor, layer_specs,
+                                          mlp)
 from mbb_suite.rl.batched.value import batched_value
 from mbb_suite.rl.common import PerTensorClippedAdam
 from mbb_suite.rl.ppo import VARIANTS, check_mbb_arguments
@@ -152,10 +153,10 @@ class BatchedPPO(SB3Bridge):
         pi, vf = self.net_arch["pi"], self.net_arch["vf"]
         self.actor_layers = [f"mlp_extractor.policy_net.{2 * i}" for i in range(len(pi))] + ["action_net"]
         self.critic_layers = [f"mlp_extractor.value_net.{2 * i}" for i in range(len(vf))] + ["value_net"]
-        specs = self._layer_specs(self.actor_layers, [self.obs_dim, *pi, self.act_dim]) + [("log_std", (self.act_dim,))]
+        specs = layer_specs(self.actor_layers, [self.obs_dim, *pi, self.act_dim]) + [("log_std", (self.act_dim,))]
         self.has_critic = variant == "baseline"
         if self.has_critic:
-            specs += self._layer_specs(self.critic_layers, [self.obs_dim, *vf, 1])
+            specs += layer_specs(self.critic_layers, [self.obs_dim, *vf, 1])
         self.params = FlatParams(self.n, specs)
         self.adam = BatchedAdam(self.params, self.learning_rate, self.adam_betas, self.adam_eps)
         # V^M: stacked per learner (a network) or one callable; an -update variant trains its own copies
@@ -190,13 +191,6 @@ class BatchedPPO(SB3Bridge):
         self.epochs_stopped: list[list[int]] = [[] for _ in range(self.n)]
         self.vm_updates: list[list[bool]] = [[] for _ in range(self.n)]
         self.history: list[list[dict]] = [[] for _ in range(self.n)]
-
-    @staticmethod
-    def _layer_specs(layers: list[str], sizes: list[int]) -> list[tuple[str, tuple[int, ...]]]:
-        specs = []
-        for name, (a, b) in zip(layers, zip(sizes[:-1], sizes[1:])):
-            specs += [(f"{name}.weight", (b, a)), (f"{name}.bias", (b,))]
-        return specs
 
     def _initialise(self, k: int, seed: int) -> None:
         """Learner k's initial weights and action stream: an SB3 ``ActorCriticPolicy`` built after

@@ -163,6 +163,15 @@ def linear_specs(prefix: str, sizes: Sequence[int]) -> list[tuple[str, tuple[int
     return specs
 
 
+def layer_specs(layers: Sequence[str], sizes: Sequence[int]) -> list[tuple[str, tuple[int, ...]]]:
+    """``(name, shape)`` of the linear layers named ``layers`` (SB3's module names, e.g. ``actor.mu.0``),
+    ``sizes[0] -> ... -> sizes[-1]``: ``{name}.weight (out, in)`` and ``{name}.bias (out,)``."""
+    specs = []
+    for name, (a, b) in zip(layers, zip(sizes[:-1], sizes[1:])):
+        specs += [(f"{name}.weight", (b, a)), (f"{name}.bias", (b,))]
+    return specs
+
+
 def mlp(x: torch.Tensor, tensors: dict[str, torch.Tensor], layers: Sequence[str], activation,
         last_activation: bool = False) -> torch.Tensor:
     """``x (N, M, in)`` through the stacked linear layers named ``layers`` (``{name}.weight (N, out, in)``,

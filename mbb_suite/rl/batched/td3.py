@@ -65,7 +65,8 @@ from stable_baselines3.td3.policies import TD3Policy
 
 from mbb_suite.rl.batched.features import BatchedFeatures
 from mbb_suite.rl.batched.ppo import one_thread
-from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, mlp
+from mbb_suite.rl.batched.td3_bridge import TD3Bridge
+from mbb_suite.rl.batched.stacked import ACTIVATIONS, BatchedAdam, FlatParams, layer_specs, mlp
 from mbb_suite.rl.common import StandardisedFeatures, TaskScaledFeatures
 from mbb_suite.rl.td3 import VARIANTS
 
@@ -85,7 +86,7 @@ def _train_freq(value) -> None:
         raise NotImplementedError(f"train_freq {value!r}: the batched TD3 engine trains after every step (1, 'step')")
 
 
-class BatchedTD3:
+class BatchedTD3(TD3Bridge):
     """N TD3 / MBB-TD3 learners of one arm in lockstep (the algorithm: the module docstring).
 
     ``envs[k]`` is learner k's ``gym.Env`` (monitored, as the SB3 path builds it), reset with
@@ -112,7 +113,7 @@ class BatchedTD3:
         if device != "cpu":
             raise NotImplementedError(f"device {device!r}: the batched engine runs on the CPU")
         if callable(learning_rate):
-            raise NotImplementedError(f"learning_rate: the batched engine takes a constant, not a schedule")
+            raise NotImplementedError("learning_rate: the batched engine takes a constant, not a schedule")
         _train_freq(train_freq)
         if not (isinstance(gradient_steps, int) and gradient_steps >= 1):
             raise NotImplementedError(f"gradient_steps {gradient_steps!r}: the batched TD3 engine takes an int >= 1")
@@ -174,8 +175,8 @@ class BatchedTD3:
         self.critic_layers = [[f"critic.qf{q}.{2 * i}" for i in range(len(qf) + 1)] for q in range(self.n_critics)]
         critic_specs = []
         for q in range(self.n_critics):
-            critic_specs += self._specs(self.critic_layers[q], [self.obs_dim + self.act_dim, *qf, 1])
-        actor_specs = self._specs(self.actor_layers, [self.obs_dim, *pi, self.act_dim])
+            critic_specs += layer_specs(self.critic_layers[q], [self.obs_dim + self.act_dim, *qf, 1])
+        actor_specs = layer_specs(self.actor_layers, [self.obs_dim, *pi, self.act_dim])
         self.actor, self.critic = FlatParams(self.n, actor_specs), FlatParams(self.n, critic_specs)
         self.actor_target, self.critic_target = FlatParams(self.n, actor_specs), FlatParams(self.n, critic_specs)
         self.actor_adam = BatchedAdam(self.actor, self.learning_rate, betas, eps)
@@ -199,13 +200,6 @@ class BatchedTD3:
         self._started = False
         self.episodes: list[list[dict]] = [[] for _ in range(self.n)]   # finished since the caller last took them
         self.losses: list[dict] = []
-
-    @staticmethod
-    def _specs(layers: list[str], sizes: list[int]) -> list[tuple[str, tuple[int, ...]]]:
-        specs = []
-        for name, (a, b) in zip(layers, zip(sizes[:-1], sizes[1:])):
-            specs += [(f"{name}.weight", (b, a)), (f"{name}.bias", (b,))]
-        return specs
 
     def _empty_buffers(self) -> dict[str, np.ndarray]:
         n, size = self.n, self.buffer_size
@@ -302,10 +296,16 @@ class BatchedTD3:
         return np.stack([np.clip(scaled[k:k + 1] + self.np_rngs[k].normal(mu, sigma).astype(dtype), -1, 1)[0]
                          for k in range(self.n)])
 
-    @one_thread
     def step(self) -> None:
-        """One env step of every learner (act, store, reset ended episodes), then ``gradient_steps`` updates
-        once ``num_timesteps > learning_starts`` (``TD3.learn`` with ``train_freq = 1``)."""
+        """One env step of every learner (:meth:`collect_step`), then ``gradient_steps`` updates once
+        ``num_timesteps > learning_starts`` (``TD3.learn`` with ``train_freq = 1``)."""
+        self.collect_step()
+        if self.num_timesteps > self.learning_starts:
+            self.train(self.gradient_steps)
+
+    @one_thread
+    def collect_step(self) -> None:
+        """One env step of every learner: act, store, reset ended episodes (appended to ``episodes[k]``)."""
         if not self._started:
             for k in range(self.n):
                 self._last_obs[k] = self._reset(k, seeded=True)
@@ -333,8 +333,6 @@ class BatchedTD3:
         if self.pos == self.buffer_size:
             self.full, self.pos = True, 0
         self.num_timesteps += 1
-        if self.num_timesteps > self.learning_starts:
-            self.train(self.gradient_steps)
 
     # --- the update ------------------------------------------------------------------------------------
     def _sample(self) -> tuple[torch.Tensor, ...]:
@@ -400,91 +398,6 @@ class BatchedTD3:
             if callback is not None and callback(self) is False:
                 break
         return self
-
-    # --- the SB3 bridge --------------------------------------------------------------------------------
-    @classmethod
-    def from_sb3(cls, models: Sequence, initialise: bool = True) -> "BatchedTD3":
-        """A batch of SB3 ``MBBTD3`` models (one arm, one env each): their settings (which must agree), envs,
-        seeds and (``initialise``) weights, Adam state and action-space streams."""
-        for k, m in enumerate(models):
-            if m.env is None or m.env.num_envs != 1:
-                raise NotImplementedError(f"model {k}: the batched engine takes models with exactly one env")
-        settings = [cls._sb3_settings(m) for m in models]
-        for k, s in enumerate(settings):
-            diff = sorted(key for key in s if key not in ("value_model", "action_noise") and s[key] != settings[0][key])
-            if diff:
-                raise ValueError(f"model {k} differs from model 0 in {diff}: one batch trains one arm")
-        engine = cls([m.env.envs[0] for m in models], [m.seed for m in models], **settings[0])
-        if initialise:
-            for k, m in enumerate(models):
-                engine.load_sb3(k, m)
-        return engine
-
-    @staticmethod
-    def _sb3_settings(m) -> dict:
-        if m.lr_schedule(0.0) != m.lr_schedule(1.0):
-            raise NotImplementedError("learning_rate: the batched engine takes a constant, not a schedule")
-        if getattr(m.replay_buffer, "optimize_memory_usage", False):
-            raise NotImplementedError("optimize_memory_usage: not supported by the batched TD3 engine")
-        policy_kwargs = {k: v for k, v in m.policy_kwargs.items()}
-        return dict(variant=m.variant, value_model=m.value_model, learning_rate=float(m.lr_schedule(1.0)),
-                    buffer_size=m.buffer_size, learning_starts=m.learning_starts, batch_size=m.batch_size, tau=m.tau,
-                    gamma=m.gamma, train_freq=m.train_freq, gradient_steps=m.gradient_steps,
-                    action_noise=m.action_noise, policy_delay=m.policy_delay,
-                    target_policy_noise=m.target_policy_noise, target_noise_clip=m.target_noise_clip,
-                    policy_kwargs=policy_kwargs)
-
-    def load_sb3(self, k: int, model) -> None:
-        """Learner k takes an SB3 TD3 model's weights (online and target), Adam moments and step counts,
-        update count and action-space stream."""
-        policy = model.policy
-        self._load_policy(k, policy.state_dict())
-        for adam, optimizer, params in ((self.actor_adam, policy.actor.optimizer, policy.actor),
-                                        (self.critic_adam, policy.critic.optimizer, policy.critic)):
-            prefix = "actor." if params is policy.actor else "critic."
-            names = {id(p): prefix + name for name, p in params.named_parameters()}
-            state = {names[id(p)]: s for p, s in optimizer.state.items() if id(p) in names and s}
-            if not state:
-                adam.load_row(k, None, None, 0)
-                continue
-            steps = {int(s["step"]) for s in state.values()}
-            if set(state) != set(adam.params.names) or len(steps) != 1:
-                raise NotImplementedError(f"learner {k}: the SB3 {prefix[:-1]} optimiser's tensors have different "
-                                          f"Adam step counts; the batched engine keeps one per learner")
-            adam.load_row(k, {n: s["exp_avg"] for n, s in state.items()},
-                          {n: s["exp_avg_sq"] for n, s in state.items()}, steps.pop())
-        self.action_spaces[k] = copy.deepcopy(model.action_space)
-        self.n_updates = int(model._n_updates)
-        self.num_timesteps = int(model.num_timesteps)
-
-    def to_sb3(self, k: int) -> dict[str, torch.Tensor]:
-        """Learner k as a state dict the SB3 path's ``TD3Policy`` (of this arm's ``MBBTD3``) loads strictly."""
-        state = {name: value.clone() for name, value in self._frozen[k].items()}
-        for params, prefix in ((self.actor, ""), (self.critic, ""), (self.actor_target, "actor_target."),
-                               (self.critic_target, self.critic_target_prefix)):
-            state.update({self._target_name(name, prefix): value for name, value in params.row(k).items()})
-        return state
-
-    def export_sb3(self, k: int, model):
-        """Write learner k into the SB3 ``MBBTD3`` ``model`` of the same arm: the policy, both optimisers'
-        Adam state and the counters SB3 saves; ``model.save(path)`` then writes an SB3 TD3 ``model.zip``.
-        The replay buffer stays in the engine (:meth:`buffer_state`). Returns ``model``."""
-        policy = model.policy
-        policy.load_state_dict(self.to_sb3(k))
-        for adam, optimizer, params, prefix in ((self.actor_adam, policy.actor.optimizer, policy.actor, "actor."),
-                                                (self.critic_adam, policy.critic.optimizer, policy.critic, "critic.")):
-            optimizer.state.clear()
-            if adam.steps[k] == 0:
-                continue
-            named = {prefix + name: p for name, p in params.named_parameters()}
-            p = adam.params
-            for name, o, s, shape in zip(p.names, p.offsets, p.sizes, p.shapes):
-                optimizer.state[named[name]] = {"step": torch.tensor(float(adam.steps[k]), dtype=torch.float32),
-                                                "exp_avg": adam.exp_avg[k, o:o + s].reshape(shape).clone(),
-                                                "exp_avg_sq": adam.exp_avg_sq[k, o:o + s].reshape(shape).clone()}
-        model.num_timesteps, model._n_updates, model._episode_num = self.num_timesteps, self.n_updates, self.episode_num[k]
-        model.action_space = copy.deepcopy(self.action_spaces[k])
-        return model
 
     # --- resuming --------------------------------------------------------------------------------------
     def buffer_state(self, k: int) -> dict[str, np.ndarray]:
