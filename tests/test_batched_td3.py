@@ -170,3 +170,14 @@ def test_refuses_what_it_does_not_support():
         BatchedTD3([model.env.envs[0]], [0], optimize_memory_usage=True)
     with pytest.raises(ValueError, match="needs a value_model"):
         BatchedTD3([model.env.envs[0]], [0], variant="vi-fixed")
+
+
+def test_a_batch_is_one_arm():
+    """Models whose settings differ (here the exploration noise) are refused, naming the setting."""
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    a, b = _sb3_model(seed=0), _sb3_model(seed=1)
+    b.action_noise = NormalActionNoise(np.zeros(2), 0.3 * np.ones(2))
+    with pytest.raises(ValueError, match="action_noise"):
+        BatchedTD3.from_sb3([a, b])
+    BatchedTD3.from_sb3([a, _sb3_model(seed=1)])   # the same noise parameters: one arm

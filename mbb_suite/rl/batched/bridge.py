@@ -13,7 +13,12 @@ from mbb_suite.rl.batched.stacked import BatchedAdam
 
 
 class SB3Bridge:
-    """Mixed into :class:`~mbb_suite.rl.batched.BatchedPPO`."""
+    """Mixed into :class:`~mbb_suite.rl.batched.BatchedPPO` (and, through ``TD3Bridge``, ``BatchedTD3``)."""
+
+    @staticmethod
+    def _comparable(value):
+        """The form in which two models' settings are compared (the value itself)."""
+        return value
 
     @classmethod
     def from_sb3(cls, models: Sequence, initialise: bool = True) -> "SB3Bridge":
@@ -28,7 +33,8 @@ class SB3Bridge:
                 raise NotImplementedError(f"model {k} has batch_hooks (the gradient probe): train it with SB3")
         settings = [cls._sb3_settings(m) for m in models]
         for k, s in enumerate(settings):
-            diff = sorted(key for key in s if key != "value_model" and s[key] != settings[0][key])
+            diff = sorted(key for key in s if key != "value_model"   # one copy per learner, from one file
+                          and cls._comparable(s[key]) != cls._comparable(settings[0][key]))
             if diff:
                 raise ValueError(f"model {k} differs from model 0 in {diff}: one batch trains one arm")
         engine = cls([m.env.envs[0] for m in models], [m.seed for m in models], **settings[0])

@@ -6,31 +6,20 @@ and learner k back out as the state dict and optimiser state of an SB3 model (:m
 from __future__ import annotations
 
 import copy
-from typing import Sequence
-
 import torch
+from stable_baselines3.common.noise import ActionNoise
+
+from mbb_suite.rl.batched.bridge import SB3Bridge
 
 
-class TD3Bridge:
-    """Mixed into :class:`~mbb_suite.rl.batched.td3.BatchedTD3`."""
+class TD3Bridge(SB3Bridge):
+    """Mixed into :class:`~mbb_suite.rl.batched.td3.BatchedTD3`: ``from_sb3`` is :class:`SB3Bridge`'s (the
+    settings of :meth:`_sb3_settings` must agree, the envs, seeds and each model's state are taken)."""
 
-    @classmethod
-    def from_sb3(cls, models: Sequence, initialise: bool = True) -> "TD3Bridge":
-        """A batch of SB3 ``MBBTD3`` models (one arm, one env each): their settings (which must agree), envs,
-        seeds and (``initialise``) weights, Adam state and action-space streams."""
-        for k, m in enumerate(models):
-            if m.env is None or m.env.num_envs != 1:
-                raise NotImplementedError(f"model {k}: the batched engine takes models with exactly one env")
-        settings = [cls._sb3_settings(m) for m in models]
-        for k, s in enumerate(settings):
-            diff = sorted(key for key in s if key not in ("value_model", "action_noise") and s[key] != settings[0][key])
-            if diff:
-                raise ValueError(f"model {k} differs from model 0 in {diff}: one batch trains one arm")
-        engine = cls([m.env.envs[0] for m in models], [m.seed for m in models], **settings[0])
-        if initialise:
-            for k, m in enumerate(models):
-                engine.load_sb3(k, m)
-        return engine
+    @staticmethod
+    def _comparable(value):
+        """Action noises compare by their parameters (``NormalActionNoise(mu=..., sigma=...)``)."""
+        return repr(value) if isinstance(value, ActionNoise) else value
 
     @staticmethod
     def _sb3_settings(m) -> dict:
