@@ -214,7 +214,10 @@ class CellSpec:
 
     def to_config(self) -> dict:
         """What ``config.json`` records of the spec (the runner adds ``versions``)."""
-        return {"run": asdict(self.run), "engine": self.engine, "identity": self.identity,
+        run = asdict(self.run)
+        if run["n_arenas"] is None:   # added with arena families: a task's cell records what it did before
+            del run["n_arenas"]
+        return {"run": run, "engine": self.engine, "identity": self.identity,
                 "total_timesteps": self.total_timesteps, "task_file": str(self.task.path),
                 "task_hash": self.task.hash, "task_overrides": list(self.task.overrides),
                 "task_toml": self.task.source, "env_id": self.env_id,
