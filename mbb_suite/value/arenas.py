@@ -58,7 +58,9 @@ class ArenaValue(ValueFunction):
         if arenas is not None:
             ids = np.asarray(arenas, dtype=np.int64).ravel()
             if ids.size == 0 or np.any(ids < 0):
-                raise ValueError(f"ArenaValue: arenas must be ids >= 0, got {ids.tolist()}")
+                shown = ids[ids < 0][:5].tolist() if ids.size else []
+                raise ValueError(f"ArenaValue: arenas must be ids >= 0, got {ids.size} ids with "
+                                 f"{int(np.sum(ids < 0))} negative (e.g. {shown})")
             if ids.size == 1:
                 return np.full(n, int(ids[0]))
             if ids.size != n:
