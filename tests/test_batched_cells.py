@@ -107,8 +107,10 @@ def test_the_engine_is_part_of_the_identity_and_a_batch_is_one_arm(tmp_path):
     assert sb3.cell == "ppo-vi-fixed-lam0.95" and mine.cell == "ppo-vi-fixed-lam0.95-batched"
     with pytest.raises(UserError, match="differ in variant"):
         batched.check_batch([mine, resolve(_cfg(tmp_path, seed=1, variant="baseline"))])
-    with pytest.raises(UserError, match="TD3"):
-        batched.check_batch([resolve(_cfg(tmp_path, algo="td3", overrides={}))])
+    td3 = resolve(_cfg(tmp_path, algo="td3", lam=1.0, overrides={}))
+    batched.check_batch([td3])   # TD3 arms are batched too (rl.batched.td3)
+    with pytest.raises(UserError, match="differ in"):
+        batched.check_batch([td3, resolve(_cfg(tmp_path, seed=1))])
     with pytest.raises(UserError, match="gradient_probe"):
         batched.check_batch([resolve(_cfg(tmp_path, gradient_probe=True))])
 
