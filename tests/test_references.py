@@ -32,9 +32,7 @@ SCOPE = ["mbb_suite", "baselines", "tasks", "docs", "README.md", "Makefile", "py
 
 # Files other engineers are rewriting now, with the one citation each still holds. Remove an entry
 # as soon as its file is fixed (the test warns when an entry is no longer needed).
-PENDING = {
-    "mbb_suite/rl/batched/__init__.py": {"DECISIONS"},   # "(DECISIONS D11)" in its module docstring
-}
+PENDING: dict[str, set[str]] = {}   # files allowed to cite one of them for now (none)
 
 # Names of a user's own files in the docs' examples, not files of the repository.
 EXAMPLES = {"tasks/my.toml"}

@@ -1,4 +1,4 @@
-"""A seed-batched PPO engine (DECISIONS D11): N learners of one arm in lockstep in one process.
+"""A seed-batched PPO engine (docs/design.md D11): N learners of one arm in lockstep in one process.
 
 :class:`BatchedPPO` trains N cells that share task, variant, protocol options and network shapes and
 differ in their seed: N envs (the SB3 path's own ``gym.Env`` objects), every trainable tensor of a

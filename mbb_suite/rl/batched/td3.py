@@ -1,4 +1,4 @@
-"""A seed-batched TD3 / MBB-TD3 engine (DECISIONS D11): N learners of one arm in lockstep in one process.
+"""A seed-batched TD3 / MBB-TD3 engine (docs/design.md D11): N learners of one arm in lockstep in one process.
 
 :class:`BatchedTD3` trains N cells that share task, variant, protocol options and network shapes and
 differ in their seed, as :class:`~mbb_suite.rl.batched.BatchedPPO` does for PPO: N envs, every
