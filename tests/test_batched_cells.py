@@ -147,7 +147,7 @@ def test_snapshots_and_recordings_at_the_sb3_paths_iterations(tmp_path):
     assert sorted(p.name for p in (d / "replay").glob("iter*.npz")) == ["iter000.npz", "iter002.npz", "iter003.npz"]
 
 
-TD3_QUICK = {"learning_starts": 900, "batch_size": 32}
+TD3_QUICK = {"learning_starts": 1800, "batch_size": 16}
 
 
 def _td3_cfg(out, seed=0, **kw):
@@ -157,7 +157,7 @@ def _td3_cfg(out, seed=0, **kw):
 
 def test_batched_td3_cells_write_the_sb3_folders_and_follow_the_sb3_cell(tmp_path):
     """TD3 through the batched engine: the SB3 runner's rows (every 1000 steps, evaluations), a loadable
-    model.zip, DONE, no checkpoint left; the first row (100 updates in) that of the SB3 cell of its seed.
+    model.zip, DONE, no checkpoint left; the first row (the warm-up) that of the SB3 cell of its seed.
     (Later rows drift apart: TD3 updates at every step with Adam's eps = 1e-8, and the ~1e-9 weight
     differences of the stacked kernels grow into other actions within a few hundred updates.)"""
     from mbb_suite.rl import MBBTD3

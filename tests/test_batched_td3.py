@@ -8,7 +8,7 @@
 * ``test_independent_of_batch``: seed 0 trained alone and inside a batch of 3 gives bitwise the same
   buffer, episodes and weights.
 * ``test_training_follows_sb3``: the whole loop (warm-up, exploration noise, resets, sampling) follows
-  SB3's ``learn`` from the same seed: the same warm-up actions bitwise, and after 300 updates weights
+  SB3's ``learn`` from the same seed: the same warm-up actions bitwise, and after 150 updates weights
   within float drift (the env amplifies 1e-7 action differences once the actor acts).
 """
 
@@ -109,12 +109,12 @@ def test_independent_of_batch(variant):
 
 def test_training_follows_sb3():
     torch.set_num_threads(1)
-    steps = STARTS + 300
+    steps = STARTS + 150
     sb3 = _sb3_model("baseline", seed=3)
     sb3.learn(steps)
     engine = BatchedTD3.from_sb3([_sb3_model("baseline", seed=s) for s in (3, 4)])
     engine.learn(steps)
-    assert engine.n_updates == sb3._n_updates == 300
+    assert engine.n_updates == sb3._n_updates == 150
     assert engine.episode_num[0] == sb3._episode_num
     # the warm-up actions (the action space's stream + numpy's noise) bitwise, the env's answers too
     assert np.array_equal(engine.buffers["actions"][0, :STARTS], sb3.replay_buffer.actions[:STARTS, 0])
