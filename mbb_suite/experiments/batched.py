@@ -173,8 +173,7 @@ def _by_resume_point(specs: "list[CellSpec]") -> "list[list[CellSpec]]":
 
 
 def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
-    from mbb_suite.experiments.cellfiles import (CHECKPOINT, PREVIOUS_CHECKPOINT, PROGRESS_FIELDS, evaluate,
-                                              save_checkpoint, save_model)
+    from mbb_suite.experiments.cellfiles import PROGRESS_FIELDS, evaluate, save_checkpoint
     from mbb_suite.rl.batched import BatchedPPO
 
     learners = [_Learner(spec) for spec in specs]
@@ -193,11 +192,7 @@ def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
             save_checkpoint(engine.export_sb3(k, lr.model), lr.dir)
 
     while engine.num_timesteps < total:
-        if STOP.is_set():
-            if engine.num_timesteps > session_steps:
-                checkpoint()
-            raise Interrupted(f"{first.run_dir.parent}: batch stopped ({stop_reason() or 'on request'}) at "
-                              f"{engine.num_timesteps} steps, every learner checkpointed; rerun to resume")
+        _stop_if_asked(engine, first, session_steps, checkpoint)
         _at_rollout_start(engine, learners, run)
         rollout = engine.collect()
         t = engine.num_timesteps
@@ -225,12 +220,7 @@ def _train_locked(specs: "list[CellSpec]", mode: str) -> None:
         for k, lr in enumerate(learners):
             if not (lr.dir / "replay" / f"iter{iteration:03d}.npz").exists():
                 _record(engine, k, lr, run, iteration)
-    for k, lr in enumerate(learners):
-        model = engine.export_sb3(k, lr.model)
-        save_model(model, lr.dir / "model.zip")
-        write_text(lr.dir / "DONE", f"{model.num_timesteps}\n")
-        for file in (CHECKPOINT, PREVIOUS_CHECKPOINT):
-            (lr.dir / file).unlink(missing_ok=True)
+    _finish(engine, learners)
 
 
 REPLAY_STATE = "replay.npz"   # a batched TD3 cell's replay buffer and random streams at its checkpoint
@@ -245,7 +235,7 @@ def _train_td3_locked(specs: "list[CellSpec]", mode: str) -> None:
     buffer and random streams (``replay.npz``, plain arrays), so a resumed learner goes on with its buffer
     (a checkpoint whose ``replay.npz`` is missing or from other steps resumes with an empty buffer, as SB3
     cells do, and says so) -- and ``model.zip`` + ``DONE`` at the end."""
-    from mbb_suite.experiments.cellfiles import CHECKPOINT, PREVIOUS_CHECKPOINT, evaluate, save_checkpoint, save_model
+    from mbb_suite.experiments.cellfiles import evaluate, save_checkpoint
     from mbb_suite.io.atomic import atomic_path
     from mbb_suite.rl.batched.td3 import BatchedTD3
 
@@ -276,11 +266,7 @@ def _train_td3_locked(specs: "list[CellSpec]", mode: str) -> None:
             save_checkpoint(engine.export_sb3(k, lr.model), lr.dir)
 
     while engine.num_timesteps < total:
-        if STOP.is_set():
-            if engine.num_timesteps > session_steps:
-                checkpoint()
-            raise Interrupted(f"{first.run_dir.parent}: batch stopped ({stop_reason() or 'on request'}) at "
-                              f"{engine.num_timesteps} steps, every learner checkpointed; rerun to resume")
+        _stop_if_asked(engine, first, session_steps, checkpoint)
         engine.collect_step()
         t = engine.num_timesteps
         if t >= next_row:
@@ -311,11 +297,27 @@ def _train_td3_locked(specs: "list[CellSpec]", mode: str) -> None:
             while next_ckpt <= t:
                 next_ckpt += run.checkpoint_every
             checkpoint()
+    _finish(engine, learners, REPLAY_STATE)
+
+
+def _stop_if_asked(engine, first: CellSpec, session_steps: int, checkpoint) -> None:
+    """On a stop request (signal, STOP): checkpoint every learner (if this session trained) and raise."""
+    if STOP.is_set():
+        if engine.num_timesteps > session_steps:
+            checkpoint()
+        raise Interrupted(f"{first.run_dir.parent}: batch stopped ({stop_reason() or 'on request'}) at "
+                          f"{engine.num_timesteps} steps, every learner checkpointed; rerun to resume")
+
+
+def _finish(engine, learners: list, *extra: str) -> None:
+    """Each learner's model.zip and DONE; its checkpoints (and ``extra`` files) removed."""
+    from mbb_suite.experiments.cellfiles import CHECKPOINT, PREVIOUS_CHECKPOINT, save_model
+
     for k, lr in enumerate(learners):
         model = engine.export_sb3(k, lr.model)
         save_model(model, lr.dir / "model.zip")
         write_text(lr.dir / "DONE", f"{model.num_timesteps}\n")
-        for file in (CHECKPOINT, PREVIOUS_CHECKPOINT, REPLAY_STATE):
+        for file in (CHECKPOINT, PREVIOUS_CHECKPOINT, *extra):
             (lr.dir / file).unlink(missing_ok=True)
 
 
