@@ -138,14 +138,21 @@ def test_sb3_values_each_step_with_its_arenas_vm(tmp_path):
     assert len({a for _, a in steps}) >= 2
 
 
-def test_make_arenas_quick_writes_a_consistent_figure_and_resumes(tmp_path, capsys):
-    results = tmp_path / "res"
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """``make arenas QUICK=1`` once for the module: ``{"results", "argv"}`` (the command line make runs)."""
+    results = tmp_path_factory.mktemp("arenas") / "res"
     dry = subprocess.run(["make", "-n", "-C", str(ROOT), "arenas", "QUICK=1", f"RESULTS={results}", "WORKERS=1"],
                          capture_output=True, text=True, timeout=60)
     line = next(ln for ln in dry.stdout.replace("\\\n", " ").splitlines() if "arenas-experiment" in ln)
     argv = line.split("mbb-suite", 1)[1].split()
     assert argv[:4] == ["arenas-experiment", "--results", str(results), "--quick"] and "--workers" in argv
     assert cli.main(argv) == 0
+    return {"results": results, "argv": argv}
+
+
+def test_make_arenas_quick_writes_a_consistent_figure_and_resumes(quick_run, capsys):
+    results, argv = quick_run["results"], quick_run["argv"]
     figures = results / "figures"
     for suffix in ("png", "csv", "json"):
         assert (figures / f"arenas.{suffix}").stat().st_size > 0
@@ -175,3 +182,66 @@ def test_make_arenas_quick_writes_a_consistent_figure_and_resumes(tmp_path, caps
     assert "finished earlier, skipped" in capsys.readouterr().out
     assert stamps == {c: (Path(c) / "eval_arenas.json").stat().st_mtime_ns for c in stamps}
     assert json.loads((figures / "arenas.json").read_text())["rows"] == report["rows"]
+
+
+def test_arena_cells_archive_and_the_figure_rebuilds_from_the_archive(quick_run, tmp_path, monkeypatch, capsys):
+    """``archive add`` takes the quick run's cells with their held-out evaluations; ``arenas-experiment
+    --from-archive`` writes the same CSV bytes from the archive alone (stored evaluations, then again
+    from the archived weights); ``figure all --from-archive`` rebuilds the registered arena figure."""
+    import shutil
+
+    from mbb_suite.experiments import archive, arenas_archived
+    from mbb_suite.experiments.arenas import EVAL_FILE, Settings
+
+    results, root = quick_run["results"], tmp_path / "archive"
+    monkeypatch.setenv(archive.ARCHIVE_ENV, str(root))
+    csv_bytes = (results / "figures" / "arenas.csv").read_bytes()
+    report = json.loads((results / "figures" / "arenas.json").read_text())
+    unevaluated = tmp_path / "unevaluated"
+    shutil.copytree(Path(report["cells"][0]["run_dir"]), unevaluated / "cell")
+    (unevaluated / "cell" / EVAL_FILE).unlink()
+    with pytest.raises(UserError, match="not evaluated"):
+        archive.add([unevaluated])
+    with pytest.raises(UserError, match="not in the archive"):
+        arenas_archived.rebuild(Settings.make(True, results=tmp_path / "early"), progress=False)
+    assert len(archive.add([results / "arenas"])["added"]) == 4 and archive.verify() == []
+    capsys.readouterr()
+    assert cli.main(["archive", "list", "--json"]) == 0
+    entries = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    by_key = {c["run_dir"].split("/arenas/", 1)[1]: c for c in report["cells"]}
+    assert {(e["family"], e["n_arenas"], e["variant"]) for e in entries} == {
+        ("car_arenas", n, v) for n in (1, 2) for v in ("baseline", "vi-fixed")}
+    for e in entries:
+        assert e["identity"] == by_key[e["key"]]["identity"] and e["task"] == f"car_arenas-n{e['n_arenas']}"
+        stored = archive.read_cell(e["id"])
+        assert stored["eval_arenas"] == (Path(by_key[e["key"]]["run_dir"]) / EVAL_FILE).read_text()
+        assert stored["final"]["test_success_rate"] == by_key[e["key"]]["test_success"]
+    # verify: the manifest's n_arenas is checked against the stored config
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["cells"][0]["n_arenas"] = 7
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert any("n_arenas 7" in p for p in archive.verify(copy))
+    # the figure from the archive alone: the same CSV bytes, nothing trained, no model rebuilt
+    out = tmp_path / "rebuilt"
+    assert cli.main(["arenas-experiment", "--from-archive", "--quick", "--results", str(out)]) == 0
+    assert (out / "figures" / "arenas.csv").read_bytes() == csv_bytes
+    again = json.loads((out / "figures" / "arenas.json").read_text())
+    assert again["arena_ids"] == report["arena_ids"] and again["rows"] == report["rows"]
+    assert again["from_archive"]["evaluated_from_weights"] == 0 and not list(out.rglob("model.zip"))
+    # evaluated again from the archived weights (the 1-arena arms: half the cost): the stored numbers
+    # (deterministic policy, seeded starts)
+    out = tmp_path / "reevaluated"
+    assert cli.main(["arenas-experiment", "--from-archive", "--reevaluate", "--quick", "--train-arenas", "1",
+                     "--results", str(out)]) == 0
+    again = json.loads((out / "figures" / "arenas.json").read_text())
+    assert again["reevaluated"] == {"cells": 2, "identical_to_stored": 2, "differ": []}
+    assert again["rows"] == [r for r in report["rows"] if r["n_train_arenas"] == 1]
+    assert len(list(out.rglob("model.zip"))) == 2
+    # registered: `figure all --from-archive` (make figures FROM=archive) rebuilds it with its settings
+    entry = arenas_archived.register(Settings.make(True))
+    assert entry["rebuildable"] and entry["settings"]["quick"] and len(entry["cells"]) == 4
+    assert archive.verify() == []
+    arenas_archived.rebuild_registered("docs/img/arenas/arenas", tmp_path / "registered", progress=False)
+    assert (tmp_path / "registered" / "figures" / "arenas.csv").read_bytes() == csv_bytes

@@ -12,7 +12,9 @@ success_rate and trap_rate, the last eval_return and eval_success, the steps tra
 and ``weights/<name>``: the trained policy's tensors -- PPO: the policy's ``state_dict`` (the actor with
 its ``log_std`` and the features extractor's normaliser buffers, the value head or ghost V^pi that
 replays draw), without a frozen V^M (``*-fixed``: the artifact the config names, rebuilt with the
-model); TD3: ``actor.*`` only (no critics). Parameters are float32 as trained; the running normaliser's
+model); TD3: ``actor.*`` only (no critics). An arena family's cell (docs/design.md D12) also holds
+``eval_arenas``: its ``eval_arenas.json`` (the arena experiment's held-out evaluation), byte for byte;
+its manifest entry adds ``family`` and ``n_arenas``. Parameters are float32 as trained; the running normaliser's
 sums stay float64 (so a rebuilt policy acts bit for bit as the trained one). No optimiser state and no
 pickles. The bytes of a cell are a function of its content (fixed zip timestamps, gzip without
 mtime), so adding the same cell again is a no-op and another content under the same id is refused.
@@ -44,6 +46,8 @@ FORMAT = 1
 MANIFEST = "manifest.json"
 ENTRY_FIELDS = ("id", "key", "identity", "task", "algo", "variant", "lam", "seed", "timesteps", "protocol",
                 "engine", "bytes", "sha256")
+ARENA_FIELDS = ("family", "n_arenas")   # an arena family's cell only (None in `list --json` for a task's cell)
+EVAL_FILE = "eval_arenas.json"          # mbb_suite.experiments.arenas.EVAL_FILE (not imported: no cycle)
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 
@@ -78,14 +82,16 @@ def _write_manifest(root: Path, manifest: dict) -> None:
 
 
 def set_figure(name: str, cells: "list[str]", rebuildable: bool, why: str = "",
-               root: "str | Path | None" = None, items: "list[str] | None" = None) -> dict:
+               root: "str | Path | None" = None, items: "list[str] | None" = None,
+               extra: "dict | None" = None) -> dict:
     """Record a figure in the manifest's ``figures`` table: the keys of its cells, whether it rebuilds
     from the archive and, if not, why (``verify`` then checks its cells are present); ``items``: the
-    study items a study's table rebuilds (:mod:`mbb_suite.experiments.ablations_archived`)."""
+    study items a study's table rebuilds (:mod:`mbb_suite.experiments.ablations_archived`); ``extra``:
+    more fields of the entry (the arena experiment's ``experiment`` and ``settings``)."""
     root = archive_root(root)
     manifest = read_manifest(root)
     manifest["figures"][name] = {"cells": sorted(cells), "rebuildable": bool(rebuildable), "why": why,
-                                 **({"items": sorted(items)} if items is not None else {})}
+                                 **({"items": sorted(items)} if items is not None else {}), **(extra or {})}
     _write_manifest(root, manifest)
     return manifest["figures"][name]
 
@@ -151,6 +157,30 @@ def _weights(model, config: dict) -> dict:
     return {k: v.detach().cpu().numpy().copy() for k, v in keep.items()}
 
 
+def evaluation_problem(folder: "str | Path", config: dict) -> "str | None":
+    """Why an arena family's finished cell in ``folder`` cannot be archived yet (None: it can, or it is a
+    task's cell): its held-out evaluation (``eval_arenas.json``) is missing, unreadable or of another
+    identity or number of train arenas."""
+    arenas = config.get("arenas")
+    if not arenas:
+        return None
+    path = Path(folder) / EVAL_FILE
+    hint = "evaluate it with `mbb-suite arenas-experiment` (the same settings) first"
+    if not path.is_file():
+        return f"not evaluated (no {EVAL_FILE}): {hint}"
+    try:
+        ev = json.loads(path.read_text())
+    except ValueError:
+        return f"{EVAL_FILE} is not JSON: {hint}"
+    identity = config.get("identity") or ""
+    if ev.get("identity") != identity or ev.get("n_train_arenas") != arenas.get("n_arenas"):
+        return (f"{EVAL_FILE} is of identity {ev.get('identity')} and {ev.get('n_train_arenas')} train arenas, the "
+                f"cell {identity} and {arenas.get('n_arenas')}: {hint}")
+    if not all(isinstance(ev.get(split), dict) and "success_rate" in ev[split] for split in ("test", "train")):
+        return f"{EVAL_FILE} lacks the test or train results: {hint}"
+    return None
+
+
 def _load_model(folder: Path, config: dict):
     from mbb_suite.rl import MBBPPO, MBBTD3
 
@@ -170,16 +200,26 @@ def cell_bytes(folder: "str | Path", key: str) -> tuple[dict, bytes]:
     if recorded_identity_of(config) != identity:
         raise UserError(f"{folder}: config.json records identity {identity}, its fields digest to "
                         f"{recorded_identity_of(config)}")
+    problem = evaluation_problem(folder, config)
+    if problem:
+        raise UserError(problem)
     progress = (folder / "progress.csv").read_bytes()
     rows = read_progress(folder / "progress.csv")
     model = _load_model(folder, config)
     final = {**_final(rows), "num_timesteps": int(model.num_timesteps), "done": (folder / "DONE").read_text(),
              "kl_stops": ([int(k) for k in model.epochs_stopped] if getattr(model, "kl_stop", None) is not None
                           else None)}
+    arenas = config.get("arenas")
+    evaluation = (folder / EVAL_FILE).read_text() if arenas else None
+    if evaluation is not None:   # the held-out evaluation's success rates, beside the training's
+        ev = json.loads(evaluation)
+        final.update({f"{split}_success_rate": ev[split]["success_rate"] for split in ("test", "train")})
     arrays = {"format": np.array(FORMAT), "identity": np.array(identity), "config": np.array(config_text),
               "final": np.array(json.dumps(final, sort_keys=True)),
               "progress_csv_gz": np.frombuffer(gzip.compress(progress, compresslevel=9, mtime=0), dtype=np.uint8)}
     arrays.update({f"weights/{k}": v for k, v in _weights(model, config).items()})
+    if evaluation is not None:
+        arrays["eval_arenas"] = np.array(evaluation)
     run = config["run"]
     algo = run.get("algo", "ppo")
     entry = {"id": cell_id(key, identity), "key": key, "identity": identity,
@@ -188,6 +228,8 @@ def cell_bytes(folder: "str | Path", key: str) -> tuple[dict, bytes]:
              "seed": int(run.get("seed", 0)), "timesteps": int(config.get("total_timesteps", 0)),
              "protocol": (config.get("protocol") or {}).get("name", run.get("protocol", "fair")),
              "engine": config.get("engine", run.get("engine", "sb3"))}
+    if arenas:
+        entry.update(family=arenas.get("family"), n_arenas=int(arenas["n_arenas"]))
     return entry, _npz_bytes(arrays)
 
 
@@ -217,13 +259,23 @@ def find_cells(results_dirs) -> tuple[list[Path], list[Path], list[str]]:
             if not isinstance(config, dict) or "run" not in config:
                 continue   # not a training cell (another tool's config)
             (finished if (path.parent / "DONE").exists() and (path.parent / "model.zip").exists()
-             else unfinished).append(path.parent)
+             and evaluation_problem(path.parent, config) is None else unfinished).append(path.parent)
     return finished, unfinished, problems
+
+
+def _unfinished_reason(folder: Path) -> str:
+    if (folder / "DONE").exists() and (folder / "model.zip").exists():
+        try:
+            return evaluation_problem(folder, json.loads((folder / "config.json").read_text())) or "unfinished"
+        except (OSError, ValueError):
+            pass
+    return "unfinished (no DONE or model.zip)"
 
 
 def add(results_dirs, root: "str | Path | None" = None, skip_unfinished: bool = False) -> dict:
     """Archive every finished cell below ``results_dirs``. Refuses (``UserError``, nothing written) an
-    unfinished cell (no ``DONE``; ``skip_unfinished``: listed as skipped instead) and a cell whose id is
+    unfinished cell (no ``DONE``, or an arena family's cell without its held-out evaluation;
+    ``skip_unfinished``: listed as skipped instead) and a cell whose id is
     archived with other bytes, naming them; the same cell again is a no-op. Cell files are written
     atomically, the manifest last. Returns ``{"added": [ids], "same": [ids], "skipped": [folders]}``."""
     root = archive_root(root)
@@ -231,7 +283,7 @@ def add(results_dirs, root: "str | Path | None" = None, skip_unfinished: bool = 
     known = {e["id"]: e for e in manifest["cells"]}
     finished, unfinished, problems = find_cells(results_dirs)
     if unfinished and not skip_unfinished:
-        problems += [f"{f}: unfinished (no DONE or model.zip)" for f in unfinished]
+        problems += [f"{f}: {_unfinished_reason(f)}" for f in unfinished]
     new, same, seen = {}, [], {}
     for folder in finished:
         config = json.loads((folder / "config.json").read_text())
@@ -265,7 +317,8 @@ def add(results_dirs, root: "str | Path | None" = None, skip_unfinished: bool = 
 
 def read_cell(cell: str, root: "str | Path | None" = None) -> dict:
     """One archived cell, its checksum checked against the manifest: ``entry``, ``config`` (dict),
-    ``config_text``, ``progress_csv`` (text), ``final`` (dict), ``weights`` ({name: array})."""
+    ``config_text``, ``progress_csv`` (text), ``final`` (dict), ``weights`` ({name: array}) and
+    ``eval_arenas`` (an arena family's cell: its ``eval_arenas.json`` text; else None)."""
     entry = next((e for e in list_cells(root) if e["id"] == cell), None)
     if entry is None:
         raise UserError(f"archive {archive_root(root)}: no cell {cell!r} (`mbb-suite archive list` shows them)")
@@ -278,13 +331,15 @@ def read_cell(cell: str, root: "str | Path | None" = None) -> dict:
     return {"entry": entry, "config": json.loads(config_text), "config_text": config_text,
             "progress_csv": gzip.decompress(arrays["progress_csv_gz"].tobytes()).decode(),
             "final": json.loads(str(arrays["final"])), "identity": str(arrays["identity"]),
+            "eval_arenas": str(arrays["eval_arenas"]) if "eval_arenas" in arrays else None,
             "weights": {k[len("weights/"):]: v for k, v in arrays.items() if k.startswith("weights/")}}
 
 
 def verify(root: "str | Path | None" = None) -> list[str]:
     """Problems of the archive (empty: none): every file's bytes and sha256 against the manifest, every
     cell's identity recomputed from its stored config against the manifest's and the id's, no file
-    outside the manifest, every figure's cells present."""
+    outside the manifest, every figure's cells present; an arena family's cell: its manifest ``family`` and
+    ``n_arenas`` those of its config, its stored evaluation of its identity and train arenas."""
     from mbb_suite.experiments.spec import recorded_identity_of
 
     root = archive_root(root)
@@ -311,6 +366,7 @@ def verify(root: "str | Path | None" = None) -> list[str]:
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as npz:
                 stored, config = str(npz["identity"]), json.loads(str(npz["config"]))
+                evaluation = json.loads(str(npz["eval_arenas"])) if "eval_arenas" in npz.files else None
         except Exception as exc:  # noqa: BLE001  (a file with the right checksum but broken content)
             problems.append(f"{cid}: unreadable ({type(exc).__name__}: {exc})")
             continue
@@ -320,6 +376,17 @@ def verify(root: "str | Path | None" = None) -> list[str]:
                             f"manifest {entry['identity']}")
         if cid != cell_id(entry["key"], entry["identity"]):
             problems.append(f"{cid}: id does not match key {entry['key']} and identity {entry['identity']}")
+        arenas = config.get("arenas")
+        if arenas or any(entry.get(f) is not None for f in ARENA_FIELDS):
+            arenas = arenas or {}
+            if (entry.get("family"), entry.get("n_arenas")) != (arenas.get("family"), arenas.get("n_arenas")):
+                problems.append(f"{cid}: manifest family {entry.get('family')} n_arenas {entry.get('n_arenas')}, its "
+                                f"config {arenas.get('family')} {arenas.get('n_arenas')}")
+            if evaluation is None:
+                problems.append(f"{cid}: an arena family's cell without its held-out evaluation ({EVAL_FILE})")
+            elif (evaluation.get("identity"), evaluation.get("n_train_arenas")) != (stored, arenas.get("n_arenas")):
+                problems.append(f"{cid}: its stored evaluation is of identity {evaluation.get('identity')} and "
+                                f"{evaluation.get('n_train_arenas')} train arenas")
     listed = {e.get("id") for e in entries}
     for path in sorted((root / "cells").glob("*.npz")) if (root / "cells").is_dir() else []:
         if path.stem not in listed:
@@ -334,9 +401,9 @@ def verify(root: "str | Path | None" = None) -> list[str]:
 
 def materialise(cell: str, dest: "str | Path", root: "str | Path | None" = None) -> Path:
     """Write the archived cell as a run folder ``dest`` (``config.json``, ``progress.csv``, ``DONE`` and a
-    ``model.zip`` rebuilt by ``build_model`` from the config with the stored weights), so that
-    ``mbb-suite replay --run DEST`` and ``mbb-suite eval --policy DEST`` work on it. Refuses a ``dest``
-    that holds another run."""
+    ``model.zip`` rebuilt by ``build_model`` from the config with the stored weights; an arena family's
+    cell also its ``eval_arenas.json``), so that ``mbb-suite replay --run DEST``, ``mbb-suite eval --policy
+    DEST`` and the arena experiment's report work on it. Refuses a ``dest`` that holds another run."""
     import torch
 
     from mbb_suite.experiments.cell import build_model, make_env
@@ -369,6 +436,8 @@ def materialise(cell: str, dest: "str | Path", root: "str | Path | None" = None)
         write_text(dest / "config.json", stored["config_text"])
         write_text(dest / "progress.csv", stored["progress_csv"])
         save_model(model, dest / "model.zip")
+        if stored["eval_arenas"] is not None:
+            write_text(dest / EVAL_FILE, stored["eval_arenas"])
         write_text(dest / "DONE", stored["final"].get("done") or f"{model.num_timesteps}\n")
     finally:
         env.close()
@@ -433,10 +502,11 @@ def _run_list(args) -> int:
     cells = list_cells(args.root)
     for e in cells:
         if args.json:
-            print(json.dumps({k: e.get(k) for k in ENTRY_FIELDS}, sort_keys=True))
+            print(json.dumps({k: e.get(k) for k in ENTRY_FIELDS + ARENA_FIELDS}, sort_keys=True))
         else:
             lam = "-" if e["lam"] is None else f"{e['lam']:g}"
-            print(f"{e['id']}  {e['algo']} {e['variant']} lam {lam} seed {e['seed']} {e['timesteps']} steps "
+            arenas = f"{e['family']} n_arenas {e['n_arenas']} " if e.get("family") else ""
+            print(f"{e['id']}  {arenas}{e['algo']} {e['variant']} lam {lam} seed {e['seed']} {e['timesteps']} steps "
                   f"{e['protocol']} {e['engine']}  {e['bytes']} bytes")
     if not args.json:
         print(f"{len(cells)} cells, {sum(e['bytes'] for e in cells)} bytes in {archive_root(args.root)}")

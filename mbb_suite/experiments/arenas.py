@@ -24,7 +24,8 @@ The experiment, for one arena family (default ``car_arenas``):
   ``arenas`` plus the family, protocol and engine where they differ from the defaults.
 
 Resumable as every experiment: finished cells (``DONE``) are skipped, killed ones resume, evaluations
-are kept. ``quick``: a pipeline check (1 and 2 train arenas, 3 test arenas, 1 seed, 512 steps).
+are kept. ``--from-archive``: the same outputs from the archive's cells and their stored evaluations,
+nothing trained (:mod:`mbb_suite.experiments.arenas_archived`). ``quick``: a pipeline check (1 and 2 train arenas, 3 test arenas, 1 seed, 512 steps).
 """
 
 from __future__ import annotations
@@ -349,7 +350,6 @@ def plot(settings: Settings, rows: list[dict], out: Path, label: str, returns: t
 def run(settings: Settings, workers: "int | None" = None, progress: bool = True) -> dict:
     """Train (or resume, or skip) every cell, evaluate every trained policy on the test and train arenas,
     and write the figure, CSV and JSON into ``RESULTS/figures/``; returns the JSON's content."""
-    from mbb_suite.experiments.paper.common import _write_csv
     from mbb_suite.experiments.spec import resolve
     from mbb_suite.experiments.sweep import run_cells
 
@@ -366,23 +366,34 @@ def run(settings: Settings, workers: "int | None" = None, progress: bool = True)
         raise RuntimeError(f"{len(failed)} cell(s) of the arena experiment failed:\n{details}")
     trained = time.time()
     evaluations = evaluate_all(settings, specs, workers, progress)
+    return write_report(settings, specs, evaluations, {k: v["ids"] for k, v in arenas.items()},
+                        {k: v["rejections"] for k, v in arenas.items()},
+                        {"train": round(trained - started, 1), "evaluate": round(time.time() - trained, 1)},
+                        started, progress)
+
+
+def write_report(settings: Settings, specs: list, evaluations: list[dict], arena_ids: dict, rejections: "dict | None",
+                 seconds: dict, started: float, progress: bool = True, extra: "dict | None" = None) -> dict:
+    """The figure, CSV and JSON of the cells ``specs`` and their evaluations into ``RESULTS/figures/`` (from
+    :func:`run`, or from the archive: :mod:`mbb_suite.experiments.arenas_archived`); returns the JSON's
+    content. The CSV depends on the evaluations alone."""
+    from mbb_suite import value
+    from mbb_suite.experiments.paper.common import _write_csv
+
     rows = aggregate(settings, specs, evaluations)
     figures = settings.results / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     total = specs[0].total_timesteps
     label = settings.label(total)
     _write_csv(figures / f"{settings.stem}.csv", CSV_FIELDS, rows)
-    from mbb_suite import value
-
     plot(settings, rows, figures / f"{settings.stem}.png", label, value.return_range(specs[0].task))
     report = {"figure": settings.stem, "family": Path(settings.family).stem, "budget": label,
               "total_timesteps": total, "seeds": settings.seeds, "lam": settings.lam, "protocol": settings.protocol,
               "engine": settings.engine, "train_arenas": list(settings.train_arenas),
               "test_arenas": settings.test_arenas, "eval_seed": EVAL_SEED,
               "statistic": "IQM over seeds, 95% percentile bootstrap CI (2000 resamples)",
-              "arena_ids": {"train": arenas["train"]["ids"], "test": arenas["test"]["ids"]},
-              "rejections": {k: v["rejections"] for k, v in arenas.items()},
-              "seconds": {"train": round(trained - started, 1), "evaluate": round(time.time() - trained, 1)},
+              "arena_ids": {"train": list(arena_ids["train"]), "test": list(arena_ids["test"])},
+              "rejections": rejections, "seconds": seconds, **(extra or {}),
               "cells": [{"run_dir": str(s.run_dir), "identity": s.identity, "variant": s.variant,
                          "n_train_arenas": s.n_arenas, "seed": s.seed,
                          "test_success": ev["test"]["success_rate"], "train_success": ev["train"]["success_rate"],
@@ -424,6 +435,15 @@ def add_arenas_experiment_parser(subparsers) -> None:
     p.add_argument("--engine", choices=["sb3", "batched"], default="batched",
                    help="batched (default: each arm's seeds as one batch) | sb3")
     p.add_argument("--batch", type=int, default=10, help="at most this many seeds per batch (--engine batched)")
+    p.add_argument("--from-archive", action="store_true",
+                   help="no training: the cells of these settings (budget flags as for training) are written from the "
+                        "archive into RESULTS/arenas with their stored evaluations, then the figure, CSV and JSON "
+                        "(docs/archive.md)")
+    p.add_argument("--archive", metavar="DIR", help="archive folder for --from-archive (default: $MBB_ARCHIVE, "
+                                                    "else baselines/archive)")
+    p.add_argument("--reevaluate", action="store_true",
+                   help="with --from-archive: evaluate every cell again from its archived weights (model.zip rebuilt) "
+                        "instead of reading its stored evaluation, and say whether the two agree")
     p.set_defaults(func=_run_cli)
 
 
@@ -441,5 +461,12 @@ def _run_cli(args) -> int:
                              train_arenas=_parse_counts(args.train_arenas), test_arenas=args.test_arenas,
                              seeds=args.seeds, timesteps=args.timesteps, lam=args.lam, protocol=args.protocol,
                              engine=args.engine, batch=args.batch)
+    if args.from_archive:
+        from mbb_suite.experiments import arenas_archived
+
+        arenas_archived.rebuild(settings, args.archive, reevaluate=args.reevaluate, workers=args.workers)
+        return 0
+    if args.archive or args.reevaluate:
+        raise UserError(f"{'--archive' if args.archive else '--reevaluate'}: only with --from-archive")
     run(settings, args.workers)
     return 0

@@ -108,16 +108,38 @@ def _run_figure(args) -> int:
 
     budget = Budget(args.timesteps, args.seeds, args.quick, args.protocol, args.v0, tasks, parse_options(args.option),
                     args.engine, args.batch)
+    rebuilt = 0
     for name in TARGETS if args.name == "all" else (args.name,):
         started = time.time()
         if args.from_archive:
-            from mbb_suite.experiments.paper.archived import NOT_REBUILDABLE, rebuild
+            from mbb_suite.experiments.paper.archived import NOT_REBUILDABLE, missing_cells, rebuild
 
             if args.name == "all" and name in NOT_REBUILDABLE:
                 print(f"{name}: not rebuildable from the archive ({NOT_REBUILDABLE[name]}), skipped")
                 continue
+            if args.name == "all":   # every rebuildable figure: a target whose cells are not archived is skipped
+                absent = missing_cells(name, budget, args.archive)
+                if absent:
+                    print(f"{name}: skipped, {len(absent)} of its cells not in the archive (e.g. {absent[0]})")
+                    continue
             png = rebuild(name, budget, Path(args.results), make_target, args.archive)
         else:
             png = make_target(name, args.results, budget, args.workers)
+        rebuilt += 1
         print(f"{name}: wrote {png}, {png.with_suffix('.csv')} ({time.time() - started:.0f} s, {budget.label})")
+    if args.name == "all" and args.from_archive:
+        from mbb_suite.experiments import arenas_archived
+
+        for name, entry in arenas_archived.registered(args.archive).items():   # the arena experiment's figures
+            if not entry["rebuildable"]:
+                print(f"{name}: skipped ({entry['why']})")
+                continue
+            started = time.time()
+            report = arenas_archived.rebuild_registered(name, Path(args.results), args.archive, progress=False)
+            rebuilt += 1
+            print(f"{name}: wrote {Path(args.results) / 'figures' / report['figure']}.png/.csv/.json "
+                  f"({time.time() - started:.0f} s, {report['budget']})")
+        if not rebuilt:
+            raise UserError(f"figure all --from-archive: no figure of this budget ({budget.label}) has its cells in "
+                            f"the archive")
     return 0

@@ -47,6 +47,18 @@ def target_specs(name: str, budget, results: Path) -> list:
     return specs
 
 
+def missing_cells(name: str, budget, root=None) -> list[str]:
+    """``key (identity)`` of every cell of target ``name`` under ``budget`` that the archive does not hold."""
+    import tempfile
+
+    from mbb_suite.experiments import archive
+
+    with tempfile.TemporaryDirectory() as tmp:
+        specs = target_specs(name, budget, Path(tmp))
+    return [f"{k} ({s.identity})" for s in specs
+            if archive.lookup(k := f"{s.task_folder}/{s.cell}/seed{s.seed}", s.identity, root) is None]
+
+
 def materialise_target(name: str, budget, results: "str | Path", root=None) -> list[Path]:
     """Write every cell of target ``name`` under ``budget`` from the archive into ``results``; returns
     their folders. Raises :class:`UserError` naming the cells the archive does not hold."""
