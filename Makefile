@@ -54,11 +54,13 @@ ablations: setup
 # The arena-family experiment (issue 26, docs/tasks.md "Arena families"): PPO baseline and VI-fixed (lambda 0.95)
 # trained on 1, 10 and 100 train arenas of car_arenas, evaluated on 100 held-out test arenas; cells in
 # $(RESULTS)/arenas/, the figure, CSV and JSON in $(RESULTS)/figures/arenas.*; QUICK=1 a pipeline check. The batched
-# engine unless ENGINE=sb3, the paper protocol unless PROTOCOL=fair.
+# engine unless ENGINE=sb3, the paper protocol unless PROTOCOL=fair. FROM=archive: from the archived cells and their
+# stored evaluations, nothing trained (docs/archive.md).
 arenas: setup
 	$(VENV)/bin/mbb-suite arenas-experiment --results $(RESULTS) $(if $(QUICK),--quick) \
 		$(if $(TIMESTEPS),--timesteps $(TIMESTEPS)) $(if $(SEEDS),--seeds $(SEEDS)) $(if $(WORKERS),--workers $(WORKERS)) \
-		$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH))
+		$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH)) \
+		$(if $(filter archive,$(FROM)),--from-archive)
 
 # make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training.
 figures: setup
