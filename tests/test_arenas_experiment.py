@@ -1,6 +1,7 @@
 """The arena-family experiment (issue 26 item 4): a family's cells resolve and train through the one cell
 machinery; the MBB arm's value of each step is the V^M of that step's arena (SB3 and the batched engine);
-``make arenas QUICK=1`` writes a consistent figure, CSV and JSON and is resumable."""
+``make arenas QUICK=1`` writes a consistent figure, CSV and JSON and is resumable (one quick run for the
+module); its cells archive with their evaluations and the figure rebuilds from the archive, the same CSV bytes."""
 
 import csv
 import json
