@@ -1,10 +1,11 @@
 """MPC (appendix problem (15)): task-file validation, open-loop plans, warm starts, failure reporting,
 closed-loop MPCPolicy in the MuJoCo envs, and the ``mbb-suite mpc`` data command.
 
-The 20-episode closed-loop checks (car >= 90 %, quadrotors and Trap-Goal >= 80 %) take several minutes on a small
-machine; they are marked ``slow`` and run with ``make test-slow`` (``pytest -m slow``). By default a
-5-episode version of each v1 task's check runs with the same thresholds; the v0 tasks' 5-episode checks
-(the same solver and policy, other task files; 2-4 min together) are ``slow`` too.
+The closed-loop checks (car >= 90 %, quadrotors and Trap-Goal >= 80 % of 20 episodes, and a 5-episode
+version of each) take several minutes on a small machine (the v1 quadrotor's 5 episodes alone ~100 s): they
+are marked ``slow`` and run with ``make test-slow`` (``pytest -m slow``). By default each v1 task's expert
+runs one episode (seed 0) and must reach the goal without a collision or a tilt: the same policy, solver and
+checks on every solve, at ``make test``'s time budget (docs/methods.md).
 """
 
 import argparse
@@ -147,6 +148,14 @@ def _check(events, rate):
     assert events.count("goal") >= math.ceil(rate * len(events)), events
 
 
+@pytest.mark.parametrize("name", ["car", "quadrotor", "trap_goal"])
+def test_mpc_policy_reaches_the_goal_in_one_episode(name):
+    """Each v1 task's expert (the car's plans with the matched model, v in [-0.8, 2.0]; the quadrotor's and
+    Trap-Goal's with theirs, RK4 plans) in one episode: the goal, no collision, no tilt."""
+    assert _closed_loop(name, range(1)) == ["goal"]
+
+
+@SLOW
 def test_mpc_policy_car_5_episodes():
     """The v1 car's expert plans with the matched model (the full system's v in [-0.8, 2.0])."""
     _check(_closed_loop("car", range(5)), 0.9)
@@ -163,11 +172,13 @@ def test_mpc_policy_quadrotor_v0_5_episodes():
     _check(_closed_loop("quadrotor_v0", range(5)), 0.8)
 
 
+@SLOW
 def test_mpc_policy_quadrotor_5_episodes():
     """The v1 quadrotor's matched expert (1.52 kg, thrust [7, 10] N, RK4 plans; 20/20 goals measured)."""
     _check(_closed_loop("quadrotor", range(5)), 0.8)
 
 
+@SLOW
 def test_mpc_policy_trap_goal_5_episodes():
     """Trap-Goal v1's matched expert (thrust [6.4, 9] N, RK4 plans; 20/20 goals measured)."""
     _check(_closed_loop("trap_goal", range(5)), 0.8)

@@ -353,6 +353,9 @@ def test_a_bad_option_is_refused_naming_it(capsys):
     assert cli.main(["figure", "fig4", "--quick", "--option", "no_such_option=1"]) == 2
     assert "'no_such_option' is unknown" in capsys.readouterr().err
     assert Budget(options={"kl_stop": 0.5, "forced_reset": True}).stem("fig4") == "fig4_forced_reset-true_kl_stop-0.5"
+    # a seed count asked for is part of the name (a 10-seed figure beside the 5-seed one), QUICK's 1 seed is not
+    assert Budget(seeds=10, engine="batched").stem("fig3") == "fig3_batched_10seeds"
+    assert Budget(seeds=1, quick=True).stem("fig3") == "fig3"
 
 
 def test_tasks_filter_names_the_task_before_v0_and_the_cli_checks_it(capsys):

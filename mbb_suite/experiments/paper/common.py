@@ -51,9 +51,11 @@ class Budget:
     def stem(self, target: str) -> str:
         """The target's file name under this budget: ``fig4``, ``fig4_car`` (``tasks``),
         ``fig4_car_forced_reset-fresh`` (``options``), so that a part or a variant of a figure does not
-        overwrite the whole."""
+        overwrite the whole; ``fig4_batched_10seeds`` (``seeds``: a count asked for, so that a
+        10-seed figure does not overwrite the sweep files' 5-seed one)."""
         return "_".join((target, *self.tasks, *(f"{k}-{_option_text(v)}" for k, v in self.options),
-                         *(("batched",) if self.engine == "batched" else ())))
+                         *(("batched",) if self.engine == "batched" else ()),
+                         *((f"{self.seeds}seeds",) if self.seeds and not self.quick else ())))
 
     @property
     def label(self) -> str:

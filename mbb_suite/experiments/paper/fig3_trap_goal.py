@@ -73,7 +73,7 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
         ax.set_title(f"{variant}: each seed's final policy ({len({r for r, _ in runs})} x {episodes} episode"
                      f"{'s' if episodes > 1 else ''})\n{outcomes}\n(blue goal, pink trap, red collision, grey timeout; "
                      f"dashed: the trap)", fontsize=7.5)
-    _write_csv(results / "figures" / "fig3_trajectories.csv", TRAJECTORY_FIELDS, trajectory_rows)
+    _write_csv(results / "figures" / f"{budget.stem('fig3')}_trajectories.csv", TRAJECTORY_FIELDS, trajectory_rows)
     title = f"Fig. 3: Trap-Goal (rates: {CURVE_NOTE})"
     return _finish(fig, title, results / "figures", "fig3", budget, rows, CURVE_FIELDS, started, _cells_of([sweep]),
                    {"statistic": CURVE_STATISTIC, "trajectories": trajectory_rows})
