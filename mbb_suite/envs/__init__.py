@@ -13,9 +13,10 @@
 env of any task by its robot kind. The class docstrings are the spec.
 
 Arena families (:mod:`mbb_suite.envs.arenas`, docs/design.md D12): ``MBB/CarArena-v1``
-(``tasks/families/car_arenas.toml``), ``gym.make(id, split="train" | "test", n_arenas=N)``. Its entry
-point is :func:`mbb_suite.vi.arenas.arena_env`, named here as a string (never imported by this
-layer): which arenas a split holds is decided by the VI.
+(``tasks/families/car_arenas.toml``) and ``MBB/QuadrotorArena-v1``
+(``tasks/families/quadrotor_arenas.toml``), ``gym.make(id, split="train" | "test", n_arenas=N)``.
+Their entry point is :func:`mbb_suite.vi.arenas.arena_env`, named here as a string (never imported
+by this layer): which arenas a split holds is decided by the VI.
 """
 
 from mbb_suite.envs.base import EVENTS, MBBEnv
@@ -28,7 +29,8 @@ ENV_IDS = {
     "car_v0": "MBB/Car-v0", "quadrotor_v0": "MBB/Quadrotor-v0", "trap_goal_v0": "MBB/TrapGoal-v0",
 }
 # family name -> Gymnasium id of its arena env
-ARENA_IDS = {"car_arenas": "MBB/CarArena-v1"}
+ARENA_IDS = {"car_arenas": "MBB/CarArena-v1", "quadrotor_arenas": "MBB/QuadrotorArena-v1"}
+_ARENA_ROBOTS = {"car_arenas": "car", "quadrotor_arenas": "quadrotor"}   # the robot an arena id's family must have
 _CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv}
 _ENTRY_CLASSES = {"car": CarEnv, "quadrotor": QuadrotorEnv, "trap_goal": TrapGoalEnv}
 
@@ -42,7 +44,8 @@ def make(task, **kwargs) -> MBBEnv:
 
 
 def register() -> None:
-    """Register the six ids (idempotent); each passes its task name as the default ``task``."""
+    """Register the six task ids (each passes its task name as the default ``task``) and the arena ids
+    (each passes its family as the default ``family``); idempotent."""
     import gymnasium as gym
 
     for task_name, env_id in ENV_IDS.items():
@@ -51,7 +54,8 @@ def register() -> None:
             gym.register(id=env_id, entry_point=f"{cls.__module__}:{cls.__name__}", kwargs={"task": task_name})
     for family, env_id in ARENA_IDS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="mbb_suite.vi.arenas:arena_env", kwargs={"family": family})
+            gym.register(id=env_id, entry_point="mbb_suite.vi.arenas:arena_env",
+                         kwargs={"family": family, "robot": _ARENA_ROBOTS[family]})
 
 
 __all__ = ["MBBEnv", "CarEnv", "QuadrotorEnv", "TrapGoalEnv", "EVENTS", "ENV_IDS", "ARENA_IDS", "make", "register"]

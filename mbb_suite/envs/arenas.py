@@ -1,13 +1,14 @@
-"""The arena-family envs: ``MBB/CarArena-v1`` (:class:`CarArenaEnv`; :class:`QuadrotorArenaEnv` for a
-quadrotor family, none ships yet) -- the base task's env whose obstacles are those of an arena of a
-family (:mod:`mbb_suite.task.families`), redrawn at every reset (docs/design.md D12).
+"""The arena-family envs: ``MBB/CarArena-v1`` (:class:`CarArenaEnv`) and ``MBB/QuadrotorArena-v1``
+(:class:`QuadrotorArenaEnv`) -- the base task's env whose obstacles are those of an arena of a
+family (:mod:`mbb_suite.task.families`), redrawn at every reset (docs/design.md D12). One mixin
+(:class:`ArenaEnv`) gives every robot's env the arena rules; a robot's class only names its env.
 
 Which ids a split holds -- its ids in order less the rejected ones, so that ``n_arenas=N`` means
 the first N accepted arenas -- needs the VI (a higher layer), so the env is given a *catalogue*:
 an object with ``id(slot) -> arena id`` (the slot-th accepted arena of the split) and
 ``task(i) -> Task`` (the accepted arena's task; ``ValueError`` for a rejected id).
-``gym.make("MBB/CarArena-v1", split=..., n_arenas=...)`` builds the env with the VI's catalogue
-through the entry point :func:`mbb_suite.vi.arenas.arena_env`.
+``gym.make("MBB/CarArena-v1", split=..., n_arenas=...)`` (or ``"MBB/QuadrotorArena-v1"``) builds the env
+with the VI's catalogue through the entry point :func:`mbb_suite.vi.arenas.arena_env`.
 
 Which arena an observation was seen in (:class:`ObservationTags`, :func:`observation_tags`): every
 observation an arena env returns (reset and step) is recorded with its arena's id, per family, in
@@ -42,7 +43,7 @@ class ObservationTags:
     first). An observation returned in two different arenas is marked ambiguous (:data:`AMBIGUOUS`):
     its arena cannot be told from it. With the car's start region a box over (x, y, theta), two arenas
     return the same float32 observation only when both are reset to the same exact state
-    (``options["state"]``).
+    (``options["state"]``); likewise the quadrotor's, a box over (x, z, phi) with zero velocities.
     """
 
     def __init__(self, capacity: int = 1 << 18):
@@ -119,7 +120,8 @@ class ArenaEnv:
             raise ValueError(f"n_arenas must be an integer >= 1, got {n_arenas!r}")
         if catalogue is None:
             raise TypeError(f"{type(self).__name__} needs the catalogue of accepted arenas: build it with "
-                            f"gym.make('MBB/CarArena-v1', ...) or mbb_suite.vi.arenas.arena_env(...)")
+                            f"gym.make('MBB/CarArena-v1' or 'MBB/QuadrotorArena-v1', ...) or "
+                            f"mbb_suite.vi.arenas.arena_env(...)")
         self.split, self.n_arenas, self.catalogue = split, int(n_arenas), catalogue
         self._robot_env.__init__(self, self.family.base_task, render_mode, width, height)
         self._spaces = (self.observation_space, self.action_space)
@@ -198,7 +200,11 @@ class CarArenaEnv(ArenaEnv, CarEnv):
 
 
 class QuadrotorArenaEnv(ArenaEnv, QuadrotorEnv):
-    """:class:`~mbb_suite.envs.quadrotor.QuadrotorEnv` on the arenas of a quadrotor family (none ships yet)."""
+    """``MBB/QuadrotorArena-v1``: :class:`~mbb_suite.envs.quadrotor.QuadrotorEnv` on the arenas of a
+    quadrotor family (default ``tasks/families/quadrotor_arenas.toml``: 3-5 boxes in place of the four
+    of the x-z hall); :class:`ArenaEnv` gives the arena rules. ``gym.make("MBB/QuadrotorArena-v1",
+    split="train" | "test", n_arenas=100, family="quadrotor_arenas", render_mode=None, width=480,
+    height=480)``."""
 
     _robot_env = QuadrotorEnv
 

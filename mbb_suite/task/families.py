@@ -15,6 +15,7 @@ table it sets overrides the base's, e.g. ``[vi.actions]``) plus one ``[generator
     clearance_start = 0.6        # min gap (m) between a box and the start region's positions (>= robot radius)
     clearance_goal = 0.6         # min gap between a box and the goal region (a disc: from its rim)
     clearance_boxes = 0.6        # min gap between two boxes (along x or along y)
+    clearance_walls = 0.0        # optional: a box nearer a side of the arena than this is grown to touch it
     max_tries = 200              # draws per box before the layout is given up (a "placement" rejection)
 
 Arena ``i`` (:func:`arena`) is a pure function of the family file's content, the generator's
@@ -69,6 +70,7 @@ class Generator:
     clearance_goal: float
     clearance_boxes: float
     max_tries: int
+    clearance_walls: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -143,6 +145,7 @@ def _load_family(path: Path, text: "str | None") -> Family:
     region.done()
     clear = {k: g.number(k, nonnegative=True) for k in ("clearance_start", "clearance_goal", "clearance_boxes")}
     max_tries = g.integer("max_tries", 200, positive=True)
+    clearance_walls = g.number("clearance_walls", 0.0, nonnegative=True)
     g.done()
     if not 0 <= boxes[0] <= boxes[1] or boxes != tuple(gen_raw["boxes"]):
         raise g.error("boxes", f"expected an integer range [low, high] with 0 <= low <= high, got {list(gen_raw['boxes'])}")
@@ -153,12 +156,15 @@ def _load_family(path: Path, text: "str | None") -> Family:
     if np.any(region_low < base_task.arena_low) or np.any(region_high > base_task.arena_high):
         raise g.error("region", f"region {region_low.tolist()}..{region_high.tolist()} leaves the arena "
                                 f"{base_task.arena_low.tolist()}..{base_task.arena_high.tolist()}")
-    radius = base_task.params["radius"]
+    radius, collision = base_task.params["radius"], base_task.collision
     if clear["clearance_start"] < radius:
         raise g.error("clearance_start", f"must be >= the robot's radius {radius} (a start must be free), "
                                          f"got {clear['clearance_start']}")
+    if collision.mode == "inflated-centre" and clear["clearance_start"] <= collision.obstacle_margin:
+        raise g.error("clearance_start", f"must be > the collision margin {collision.obstacle_margin} of the robot's "
+                                         f"centre (a start must be free), got {clear['clearance_start']}")
     generator = Generator(version, boxes, size, region_low, region_high, clear["clearance_start"],
-                          clear["clearance_goal"], clear["clearance_boxes"], max_tries)
+                          clear["clearance_goal"], clear["clearance_boxes"], max_tries, clearance_walls)
     name = raw.get("name", path.stem)
     content = {"name": name, "base": resolved, "generator": gen_raw}
     digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
@@ -190,10 +196,12 @@ def layout(family: "str | Path | Family", i: int) -> Layout:
     """The boxes of arena ``i`` (pure: the family's content, its generator version and ``i``).
 
     The stream ``default_rng([version, i, crc32(name)])`` draws the number of boxes, then per box its
-    two side lengths and its lower corner (uniform in the placement region), redrawn up to
-    ``max_tries`` times until it keeps the clearances to the start region, the goal region (the
-    reduced model's too, where it has its own) and the boxes placed before it; a box that never fits
-    makes the layout a placement rejection (``boxes=None``)."""
+    two side lengths and its lower corner (uniform in the placement region), grown to touch each side
+    of the arena it comes nearer than ``clearance_walls`` to (where that is set: no corridor along a
+    wall, the ground or the ceiling narrower than it), and redrawn up to ``max_tries`` times until it
+    keeps the clearances to the start region, the goal region (the reduced model's too, where it has
+    its own) and the boxes placed before it; a box that never fits makes the layout a placement
+    rejection (``boxes=None``)."""
     fam = load_family(family)
     split_of(i)
     g, task = fam.generator, fam.base_task
@@ -208,6 +216,9 @@ def layout(family: "str | Path | Family", i: int) -> Layout:
             size = rng.uniform(g.size[0], g.size[1], 2)
             low = np.round(rng.uniform(g.region_low, g.region_high - size), 3)
             high = np.round(low + size, 3)
+            if g.clearance_walls > 0:
+                low = np.where(low - task.arena_low < g.clearance_walls, task.arena_low, low)
+                high = np.where(task.arena_high - high < g.clearance_walls, task.arena_high, high)
             if _box_gap(low, high, start_low, start_high) < g.clearance_start:
                 continue
             if any(_gap_to_region(task, low, high, goal) < g.clearance_goal for goal in goals):

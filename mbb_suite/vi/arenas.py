@@ -2,7 +2,8 @@
 
 * :func:`solve_arena` -- the grid VI of an arena's reduced model (the family's ``[vi]``), solved on
   first use and cached by its *model hash* (with the ``[vi]`` settings and γ: :func:`cache_key`), in
-  memory (the last :data:`MEMORY_SOLUTIONS`) and as ``<data>/arenas/vi_<key>.npz`` (``<data>`` =
+  memory (the last :data:`MEMORY_SOLUTIONS`, at most :data:`MEMORY_BYTES` of grids: a quadrotor grid is
+  a few MB) and as ``<data>/arenas/vi_<key>.npz`` (``<data>`` =
   ``$MBB_DATA`` or ``./data``, :func:`mbb_suite.paths.user_data_dir`), written atomically and loaded
   with the usual model-hash / γ / checksum checks (a damaged file is solved again).
 * :func:`verdict` -- is arena ``i`` accepted? A layout the generator cannot place is rejected
@@ -16,7 +17,7 @@
 * :class:`Catalogue` -- a split's accepted arenas in id order (what ``n_arenas`` counts) and the
   rejections met on the way (:meth:`Catalogue.rejections`); the env of :mod:`mbb_suite.envs.arenas`
   reads it.
-* :func:`arena_env` -- the Gymnasium entry point of ``MBB/CarArena-v1``.
+* :func:`arena_env` -- the Gymnasium entry point of ``MBB/CarArena-v1`` and ``MBB/QuadrotorArena-v1``.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from mbb_suite.vi.settings import DEFAULT_GAMMA, read_settings
 from mbb_suite.vi.solver import solve
 
 ACCEPT_ABOVE = 0.0
-MEMORY_SOLUTIONS = 256        # VI grids kept in memory (about 50 kB each for the car's 25 x 25 x 9)
+MEMORY_SOLUTIONS = 256        # VI grids kept in memory (about 50 kB each for the car's 25 x 25 x 9) ...
+MEMORY_BYTES = 1 << 30        # ... and at most this many bytes of them (a quadrotor family's grid: ~4 MB)
 MEMORY_TASKS = 1024           # arena tasks kept in memory (building one parses and hashes a task: ~10 ms)
 
 __all__ = ["ACCEPT_ABOVE", "Verdict", "Catalogue", "arena_env", "arena_task", "cache_dir", "cache_key",
@@ -55,12 +57,19 @@ def cache_dir() -> Path:
     return paths.user_data_dir() / "arenas"
 
 
-def _remember(cache: OrderedDict, key, value, limit: int):
+def _remember(cache: OrderedDict, key, value, limit: int, size=None, max_bytes: int | None = None):
+    """Put ``value`` in the LRU ``cache``: at most ``limit`` entries and, with ``size`` (bytes of an
+    entry), at most ``max_bytes`` in all (the newest entry is always kept)."""
     cache[key] = value
     cache.move_to_end(key)
-    while len(cache) > limit:
+    while len(cache) > limit or (size is not None and len(cache) > 1
+                                 and sum(size(v) for v in cache.values()) > max_bytes):
         cache.popitem(last=False)
     return value
+
+
+def _grid_bytes(result: VIResult) -> int:
+    return int(result.values.nbytes + result.events.nbytes)
 
 
 def arena_task(family, i: int) -> Task:
@@ -101,7 +110,7 @@ def solve_arena(task: Task, gamma: float = DEFAULT_GAMMA) -> VIResult:
     if result is None:
         result = solve(task, gamma=gamma, progress=False)
         save(result, path)
-    return _remember(_SOLUTIONS, key, result, MEMORY_SOLUTIONS)
+    return _remember(_SOLUTIONS, key, result, MEMORY_SOLUTIONS, _grid_bytes, MEMORY_BYTES)
 
 
 @dataclass(frozen=True)
@@ -233,8 +242,15 @@ class Catalogue:
 
 
 def arena_env(family: str = "car_arenas", split: str = "train", n_arenas: int = 100, render_mode=None,
-              width: int = 480, height: int = 480):
-    """The env of a family's split (the entry point of ``MBB/CarArena-v1``): the robot's arena env
-    (:mod:`mbb_suite.envs.arenas`) with this module's :class:`Catalogue`."""
+              width: int = 480, height: int = 480, robot: str | None = None):
+    """The env of a family's split (the entry point of ``MBB/CarArena-v1`` and ``MBB/QuadrotorArena-v1``):
+    the robot's arena env (:mod:`mbb_suite.envs.arenas`) with this module's :class:`Catalogue`.
+    ``robot`` (what a registered id passes): the robot the family must be of (``ValueError`` otherwise)."""
     fam = families.load_family(family)
+    if robot is not None and fam.robot != robot:
+        raise ValueError(f"family: {fam.name!r} is a {fam.robot} family; this id takes {robot} families "
+                         f"(gym.make('{_ARENA_ID_OF_ROBOT.get(fam.robot, '?')}', ...) for it)")
     return ARENA_CLASSES[fam.robot](fam, split, n_arenas, Catalogue(fam, split), render_mode, width, height)
+
+
+_ARENA_ID_OF_ROBOT = {"car": "MBB/CarArena-v1", "quadrotor": "MBB/QuadrotorArena-v1"}

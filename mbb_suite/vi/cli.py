@@ -1,4 +1,5 @@
-"""``mbb-suite vi``: solve a task's V^M and write the artifact (:func:`add_vi_parser`, :func:`run_vi`)."""
+"""``mbb-suite vi``: solve a task's V^M, or an arena's (``--family F --arena I``: docs/design.md D12), and
+write the artifact (:func:`add_vi_parser`, :func:`run_vi`)."""
 
 from __future__ import annotations
 
@@ -29,15 +30,47 @@ def _grid_arg(text: str) -> tuple[int, ...]:
     return sizes
 
 
+def _task_of(args: argparse.Namespace):
+    """``(task, is_arena)``: ``--task``'s task, or arena ``--arena`` of ``--family`` (exactly one of them)."""
+    from mbb_suite.io.checks import UserError
+
+    family, arena = getattr(args, "family", None), getattr(args, "arena", None)
+    if (args.task is None) == (family is None):
+        raise UserError("give exactly one of --task and --family")
+    if family is None:
+        if arena is not None:
+            raise UserError("--arena: needs --family (an arena family), not --task")
+        return task_lib.load(args.task), False
+    if arena is None:
+        raise UserError("--family: needs --arena (the arena id: train 0 .. 2^20 - 1, test from 2^20)")
+    from mbb_suite.task import TaskError, families
+
+    if arena < 0:
+        raise UserError(f"--arena must be an id >= 0, got {arena}")
+    try:
+        return families.arena(families.load_family(family), arena), True
+    except (TaskError, ValueError) as exc:
+        raise UserError(f"--family {family} --arena {arena}: {exc}") from None
+
+
 def add_vi_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``vi`` sub-command: ``mbb-suite vi --task car [--grid 101,101,72] [--gamma 0.998] [--out P]``."""
+    """Add the ``vi`` sub-command: ``mbb-suite vi --task car [--grid 101,101,72] [--gamma 0.998] [--out P]``, or
+    ``mbb-suite vi --family quadrotor_arenas --arena 1048576 [...]`` for an arena of a family."""
     p = subparsers.add_parser("vi", help="solve the grid value iteration V^M of a task's reduced model",
                               description="Grid value iteration on the reduced model; settings from the task's "
                                           "[vi] table. Writes an .npz artifact, by default <data>/vi_<task>.npz "
                                           "where <data> is $MBB_DATA if set, else ./data (the shipped "
                                           "baselines/ are only written with an explicit --out there, and an "
-                                          "existing file there is only replaced with --force).")
-    p.add_argument("--task", required=True, help="task name (car, quadrotor, trap_goal) or path to a task .toml")
+                                          "existing file there is only replaced with --force). With --family "
+                                          "and --arena: the V^M of that arena of the family (its reduced model and "
+                                          "the family's [vi]), read from or added to the arena cache "
+                                          "<data>/arenas unless --grid, --mode or --max-sweeps change it; by "
+                                          "default written to <data>/vi_<family>-<arena>.npz.")
+    p.add_argument("--task", default=None, help="task name (car, quadrotor, trap_goal) or path to a task .toml")
+    p.add_argument("--family", default=None,
+                   help="an arena family (tasks/families/, or a family .toml) instead of --task; needs --arena")
+    p.add_argument("--arena", type=int, default=None,
+                   help="with --family: the arena id (train 0 .. 2^20 - 1, test from 2^20)")
     p.add_argument("--grid", type=_grid_arg, default=None, help="grid sizes per state axis, e.g. 101,101,72")
     p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
                    help=f"RL discount per env step (default {DEFAULT_GAMMA}, PPO; TD3 uses 0.99)")
@@ -59,13 +92,18 @@ def run_vi(args: argparse.Namespace) -> int:
     check_int("--max-sweeps", getattr(args, "max_sweeps", None), 1, optional=True)
     from mbb_suite import paths
 
-    task = task_lib.load(args.task)
+    task, cached = _task_of(args)
     out = paths.output_path(args.out, f"vi_{task.name}.npz", getattr(args, "force", False))
     settings = read_settings(task, args.grid)
     if getattr(args, "mode", None):
         settings = settings.replace(mode=args.mode)
-    result = solve(task, gamma=args.gamma, settings=settings, progress=not getattr(args, "quiet", False),
-                   max_sweeps=getattr(args, "max_sweeps", None))
+    if cached and args.grid is None and not getattr(args, "mode", None) and getattr(args, "max_sweeps", None) is None:
+        from mbb_suite.vi.arenas import solve_arena
+
+        result = solve_arena(task, args.gamma)        # the arena's cached V^M (solved and cached if new)
+    else:
+        result = solve(task, gamma=args.gamma, settings=settings, progress=not getattr(args, "quiet", False),
+                       max_sweeps=getattr(args, "max_sweeps", None))
     out = save(result, out)
     m = result.metadata
     discount = (f"discount {m['discount_per_backup']:g} per backup (D6 overridden)" if m.get("discount_override")
