@@ -169,14 +169,30 @@ def test_report_reads_finished_cells_and_says_what_matters(tmp_path):
         assert alone[("A", "vi-fixed")][key] == rows[("A", "vi-fixed")][key], key
 
 
+# one item of each kind: fair start (T0), a V^M option (C2), the paper protocol with its KL stop (Cfull, Qfull),
+# without it (T-kl), TD3 (Dfull). `make test` trains these; the whole study's ~200 quick cells (about 2 min
+# of both cores) train in `make test-slow`.
+QUICK_ITEMS = ("T0", "T-kl", "C2", "Cfull", "Qfull", "Dfull")
+
+
+def test_make_ablations_quick_runs_one_item_of_each_kind(tmp_path, capsys):
+    _quick_study(tmp_path, capsys, QUICK_ITEMS)
+
+
+@pytest.mark.slow
 def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
-    assert cli.main(["ablations", "--quick", "--results", str(tmp_path), "--workers", "2"]) == 0
+    _quick_study(tmp_path, capsys, None)
+
+
+def _quick_study(tmp_path, capsys, only):
+    args = ["--items", ",".join(only)] if only else []
+    assert cli.main(["ablations", "--quick", "--results", str(tmp_path), "--workers", "2", *args]) == 0
     out = capsys.readouterr().out
     assert "failed" not in out
     study = ablations.load_study(STUDY)
     with (tmp_path / "figures" / "ablations_quick.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert {r["item"] for r in rows} == {i.name for i in study.items}
+    assert {r["item"] for r in rows} == (set(only) if only else {i.name for i in study.items})
     assert all(r["seeds"] == "1" for r in rows)
     # the KL stop's firings are read from each run's model: a count for the PPO items with a KL stop,
     # nothing for the fair ones (no KL stop) and for TD3
@@ -190,13 +206,13 @@ def test_make_ablations_quick_runs_the_whole_study(tmp_path, capsys):
     # every finished seed is in the ledger under its run's recorded identity; without the cells the
     # report gives the same table from it (the identities of real config.json files match)
     ledger = ablations.read_ledger(tmp_path / "figures" / "ablations_quick_seeds.csv")
-    unique = {str(c.run_dir) for per in ablations.cells(study, tmp_path, quick=True).values()
+    unique = {str(c.run_dir) for per in ablations.cells(study, tmp_path, quick=True, only=only).values()
               for cfgs in per.values() for c in cfgs}
     assert len(ledger) == len(unique)
     shutil.rmtree(tmp_path / "ablations" / "quick")
     before = {(r["item"], r["arm"]): r for r in rows}
     after = {(r["item"], r["arm"]): {k: (str(v) if not isinstance(v, float) else f"{v:.4f}") for k, v in r.items()}
-             for r in ablations.report(study, tmp_path, quick=True)}
+             for r in ablations.report(study, tmp_path, quick=True, only=only)}
     for key, row in before.items():
         for field in ("success_per_seed", "positive_from", "kl_cut_per_seed", "success_iqm", "return_iqm", "effect"):
             assert row[field] == after[key].get(field, ""), (key, field)

@@ -64,8 +64,9 @@ def test_trap_goal_v1_lowering_the_thrust_leads_into_the_trap():
     assert r["outcomes"]["trap"]["ci_low"] >= 0.30 and r["outcomes"]["goal"]["count"] == 0, _summary(r)
 
 
+@pytest.mark.slow   # the wheel-servo car is ~4x slower to step: ~20 s of make test's budget for a v0 contrast
 def test_car_v0_contrast_no_goal_mostly_timeouts():
-    r = preflight("car_v0", 100, progress=False)   # the wheel-servo car is ~4x slower to step
+    r = preflight("car_v0", 100, progress=False)
     _check_result(r, 100)
     assert r["outcomes"]["goal"]["count"] == 0 and r["outcomes"]["goal"]["ci_high"] < 0.05, _summary(r)
     assert r["outcomes"]["timeout"]["ci_low"] > 0.5, _summary(r)
