@@ -2,7 +2,7 @@
 its generator, splits, acceptance by the VI and V^M cache.
 
 Kept cheap (a few seconds of CPU): the shipped family's VI grid takes tens of seconds per arena, so the
-tests that need a VI run on ``COARSE``, the shipped family file with a 7 x 3 x 7 x 3 x 5 x 5 grid and 3 x 3
+tests that need a VI run on a coarse copy of the shipped family file with a 7 x 3 x 7 x 3 x 5 x 5 grid and 3 x 3
 actions. It keeps the shipped family's name and generator, so its arena ``i`` has the same boxes as the
 shipped family's (only its V^M, and so perhaps its verdict, differs); ``gym.make`` takes it through the
 id's ``family`` keyword. The greedy VI policy's success on the shipped grid is the slow test at the end.
@@ -23,21 +23,23 @@ from mbb_suite.task import families
 from mbb_suite.vi import arenas
 
 SHIPPED = TASKS / "families" / "quadrotor_arenas.toml"
-COARSE_VI = """
-[vi.grid]
-size = [7, 3, 7, 3, 5, 5]
-[vi.actions]
-size = [3, 3]
-[vi.policy]
-action_size = [5, 5]
-"""
+
+
+def _coarse_text() -> str:
+    """The shipped family file with its [vi] grid, thrust grid and greedy grid made coarse."""
+    text = SHIPPED.read_text()
+    for old, new in (("size = [11, 7, 11, 7, 9, 9]", "size = [7, 3, 7, 3, 5, 5]"),
+                     ("[vi.actions]\nsize = [4, 4]", "[vi.actions]\nsize = [3, 3]\n[vi.policy]\naction_size = [5, 5]")):
+        assert old in text, f"{SHIPPED} no longer holds {old!r}: update this test's coarse copy"
+        text = text.replace(old, new)
+    return text
 
 
 @pytest.fixture(scope="module")
 def coarse(tmp_path_factory):
     """The shipped family with a coarse VI grid (same name and generator: the same boxes per id)."""
     path = tmp_path_factory.mktemp("families") / "quadrotor_arenas.toml"
-    path.write_text(SHIPPED.read_text() + COARSE_VI)
+    path.write_text(_coarse_text())
     return path
 
 
