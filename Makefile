@@ -62,9 +62,11 @@ arenas: setup
 		$(if $(PROTOCOL),--protocol $(PROTOCOL)) $(if $(ENGINE),--engine $(ENGINE)) $(if $(BATCH),--batch $(BATCH)) \
 		$(if $(filter archive,$(FROM)),--from-archive)
 
-# make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training.
+# make figures FROM=archive RESULTS=DIR: every rebuildable figure from the archive (baselines/archive), no training:
+# the registered paper and arena figures, each at its recorded budget, and the batched study table.
 figures: setup
-	$(if $(filter archive,$(FROM)),$(VENV)/bin/mbb-suite figure all --from-archive $(FIGURE_ARGS),$(MAKE) fig2 table1 fig3 fig4 fig5 fig6 fig7)
+	$(if $(filter archive,$(FROM)),$(VENV)/bin/mbb-suite figure all --from-archive $(FIGURE_ARGS) && \
+		$(VENV)/bin/mbb-suite ablations --from-archive --engine batched --results $(RESULTS),$(MAKE) fig2 table1 fig3 fig4 fig5 fig6 fig7)
 
 # make strips: the README's frame strips (docs/img/strips/<task>.png) of archived trained policies: 6 frames
 # of one deterministic episode (--seed: its episode seed; each one reaches the goal), no training.

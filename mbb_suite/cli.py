@@ -197,7 +197,7 @@ LAZY_COMMANDS = {
 
 # The stored evidence (docs/archive.md, D13): the archive of finished cells, runs against it, videos.
 LAZY_COMMANDS.update({
-    "archive": ("mbb_suite.experiments.archive", "add_archive_parser",
+    "archive": ("mbb_suite.experiments.archive_cli", "add_archive_parser",
                 "the archive of finished cells (baselines/archive): add, verify, list"),
     "compare": ("mbb_suite.experiments.compare", "add_compare_parser",
                 "overlay your runs on an archived cell's band (IQM, bootstrap CI)"),
@@ -210,7 +210,7 @@ LAZY_COMMANDS.update({
 LAZY_COMMANDS.update({
     "arenas": ("mbb_suite.vi.arenas_cli", "add_arenas_parser",
                "list (and precompute the V^M of) the arenas of a family's split"),
-    "arenas-experiment": ("mbb_suite.experiments.arenas", "add_arenas_experiment_parser",
+    "arenas-experiment": ("mbb_suite.experiments.arenas_cli", "add_arenas_experiment_parser",
                           "PPO baseline vs VI-fixed trained on 1, 10, 100 arenas of a family, evaluated on "
                           "held-out test arenas (make arenas)"),
 })

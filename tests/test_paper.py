@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -233,6 +234,31 @@ def test_a_finished_target_reruns_without_training(quick, monkeypatch):
 
     monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
     assert cli.main(["figure", "table1", "--quick", "--results", str(quick), "--workers", "1"]) == 0
+
+
+def test_a_figure_reads_its_budgets_seeds_only(quick, tmp_path, monkeypatch):
+    """A seed folder another budget trained into a cell (e.g. seeds 5-9 of a 10-seed run) is not drawn
+    into the figure of a smaller budget: the CSV is the same with it on disk."""
+    from mbb_suite.experiments import runner
+
+    monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
+    results = tmp_path / "results"
+    shutil.copytree(quick, results)
+    before = (results / "figures" / "table1.csv").read_bytes(), (results / "figures" / "fig4.csv").read_bytes()
+    for seed0 in [*results.glob("runs/*/ppo-*/seed0")]:
+        extra = seed0.with_name("seed7")
+        shutil.copytree(seed0, extra)
+        progress = extra / "progress.csv"
+        lines = progress.read_text().splitlines()
+        header = lines[0].split(",")
+        k = header.index("mean_return")
+        rows = [line.split(",") for line in lines[1:]]
+        for r in rows:
+            r[k] = "123456.0"                     # a seed whose rows would show in any statistic
+        progress.write_text("\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n")
+    for name in ("table1", "fig4"):
+        assert cli.main(["figure", name, "--quick", "--results", str(results), "--workers", "1"]) == 0
+    assert ((results / "figures" / "table1.csv").read_bytes(), (results / "figures" / "fig4.csv").read_bytes()) == before
 
 
 def test_another_budget_in_the_same_results_folder_is_refused(quick):

@@ -25,3 +25,13 @@ def test_a_figure_rebuilt_from_the_archive_has_the_same_csv(tmp_path, capsys):
     assert all("nothing trained" in line for line in out.splitlines() if "finished earlier" in line)
     with pytest.raises(UserError, match="not rebuildable"):
         rebuild.materialise_target("fig5", budget, tmp_path / "x", root)
+    # registered with its budget, `figure all --from-archive` (make figures FROM=archive) draws it at that
+    # budget whatever budget the command line gives, with the same CSV bytes
+    entry = rebuild.register("fig4", budget, root, stem="docs/img/paper_v1/fig4_car")
+    assert entry["rebuildable"] and entry["target"] == "fig4" and entry["budget"]["tasks"] == ["car"]
+    assert rebuild.registered_targets(root) == {"docs/img/paper_v1/fig4_car": ("fig4", budget)}
+    from mbb_suite import cli
+
+    assert cli.main(["figure", "all", "--from-archive", "--archive", str(root), "--results", str(tmp_path / "all")]) == 0
+    assert "docs/img/paper_v1/fig4_car: wrote" in capsys.readouterr().out
+    assert (tmp_path / "all" / "figures" / png.with_suffix(".csv").name).read_bytes() == png.with_suffix(".csv").read_bytes()

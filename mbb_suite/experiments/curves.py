@@ -29,13 +29,17 @@ def read_progress(path: "str | Path") -> list[dict]:
     return rows
 
 
-def load_cell(cell_dir: "str | Path", column: str = "mean_return") -> tuple[np.ndarray, np.ndarray, list[str]]:
+def load_cell(cell_dir: "str | Path", column: str = "mean_return", seeds=None) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """``(timesteps, values (seeds x T), seed names)`` of one cell, truncated to the shortest seed.
 
-    Only finished seeds (``DONE``) and running ones with rows are read; empty cells, unknown columns
-    and progress files whose timesteps are not strictly increasing raise ``ValueError``."""
+    Only finished seeds (``DONE``) and running ones with rows are read; ``seeds`` (ints): only these seed
+    folders (a figure reads its budget's seeds, not every seed trained into the folder); empty cells,
+    unknown columns and progress files whose timesteps are not strictly increasing raise ``ValueError``."""
     runs = []
+    wanted = None if seeds is None else {f"seed{int(s)}" for s in seeds}
     for seed_dir in sorted(Path(cell_dir).glob("seed*")):
+        if wanted is not None and seed_dir.name not in wanted:
+            continue
         path = seed_dir / "progress.csv"
         if not path.exists():
             continue
@@ -145,14 +149,15 @@ class Band(NamedTuple):
 
 def plot_band(ax, cell: "str | Path", column: str, label: str, colour=None, style: str = "-",
               limits: "tuple[float, float] | None | str" = "auto", statistic: str = "iqm",
-              seed_lines: bool = True, lw: float = 1.8, zorder: float = 2) -> Band:
+              seed_lines: bool = True, lw: float = 1.8, zorder: float = 2, seeds=None) -> Band:
     """Draw one cell's curve on ``ax``, x in environment steps: the IQM over seeds with its 95 %
     stratified-bootstrap CI (:func:`iqm_band`; ``statistic="mean"``: mean +- std), the band clipped to
     ``limits`` (``"auto"``: :func:`metric_range` of the cell), and, with at most :data:`SEED_LINES` seeds,
-    each seed as a thin line (``seed_lines``). ``label`` gets the seed count appended ("1 seed", "5 seeds")."""
+    each seed as a thin line (``seed_lines``). ``label`` gets the seed count appended ("1 seed", "5 seeds").
+    ``seeds``: only these seeds of the cell (:func:`load_cell`)."""
     if statistic not in STATISTICS:
         raise ValueError(f"statistic {statistic!r}: one of {', '.join(STATISTICS)}")
-    steps, values, seeds = load_cell(cell, column)
+    steps, values, seeds = load_cell(cell, column, seeds)
     if limits == "auto":
         limits = metric_range(column, cell)
     if statistic == "iqm":

@@ -129,6 +129,15 @@ def _run_figure(args) -> int:
         print(f"{name}: wrote {png}, {png.with_suffix('.csv')} ({time.time() - started:.0f} s, {budget.label})")
     if args.name == "all" and args.from_archive:
         from mbb_suite.experiments import arenas_archived
+        from mbb_suite.experiments.paper.archived import registered_targets, rebuild
+
+        for entry, (name, recorded) in registered_targets(args.archive).items():   # each at its own budget
+            if recorded == budget:
+                continue                                    # drawn above
+            started = time.time()
+            png = rebuild(name, recorded, Path(args.results), make_target, args.archive)
+            rebuilt += 1
+            print(f"{entry}: wrote {png}, {png.with_suffix('.csv')} ({time.time() - started:.0f} s, {recorded.label})")
 
         for name, entry in arenas_archived.registered(args.archive).items():   # the arena experiment's figures
             if not entry["rebuildable"]:

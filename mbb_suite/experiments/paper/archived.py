@@ -100,10 +100,34 @@ def rebuild(name: str, budget, results: "str | Path", draw, root=None) -> Path:
     return draw(name, Path(results), budget, workers=1)
 
 
+def budget_record(budget) -> dict:
+    """The fields of a :class:`~mbb_suite.experiments.paper.common.Budget`, as the figures table records them."""
+    return {"timesteps": budget.timesteps, "seeds": budget.seeds, "quick": budget.quick, "protocol": budget.protocol,
+            "v0": budget.v0, "tasks": list(budget.tasks), "options": dict(budget.options), "engine": budget.engine,
+            "batch": budget.batch}
+
+
+def registered_targets(root=None) -> dict:
+    """``{entry name: (target, Budget)}``: the paper figures of the archive's ``figures`` table that record
+    their target and budget and rebuild from the archive (``make figures FROM=archive`` draws each)."""
+    from mbb_suite.experiments import archive
+    from mbb_suite.experiments.paper.common import Budget
+
+    out = {}
+    for name, entry in sorted(archive.read_manifest(root)["figures"].items()):
+        if entry.get("rebuildable") and "target" in entry and "budget" in entry:
+            b = dict(entry["budget"])
+            out[name] = (entry["target"], Budget(b["timesteps"], b["seeds"], b["quick"], b["protocol"], b["v0"],
+                                                 tuple(b["tasks"]), tuple(b["options"].items()), b["engine"],
+                                                 b["batch"]))
+    return out
+
+
 def register(name: str, budget, root=None, stem: "str | None" = None) -> dict:
     """Record target ``name`` under ``budget`` in the archive's ``figures`` table (as ``stem``, default the
-    figure's file stem, e.g. ``fig4_car_batched``) with the keys of its cells, rebuildable from the
-    archive where every cell is archived and the target reads nothing else (:data:`NOT_REBUILDABLE`)."""
+    figure's file stem, e.g. ``fig4_car_batched``) with the keys of its cells, the target and the budget
+    (:func:`registered_targets`), rebuildable from the archive where every cell is archived and the
+    target reads nothing else (:data:`NOT_REBUILDABLE`)."""
     import tempfile
 
     from mbb_suite.experiments import archive
@@ -114,4 +138,4 @@ def register(name: str, budget, root=None, stem: "str | None" = None) -> dict:
     missing = [k for k, s in zip(keys, specs) if archive.lookup(k, s.identity, root) is None]
     why = NOT_REBUILDABLE.get(name, "") or (f"{len(missing)} of its {len(keys)} cells are not archived" if missing else "")
     return archive.set_figure(stem or budget.stem(name), keys if not missing else [k for k in keys if k not in missing],
-                              not why, why, root)
+                              not why, why, root, extra={"target": name, "budget": budget_record(budget)})

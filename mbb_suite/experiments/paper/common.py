@@ -214,15 +214,16 @@ def _arm_panels(variants, baseline: str = "baseline") -> list[list[str]]:
 
 
 def _curve(ax, rows: list, cell: Path, column: str, task: str, series: str, colour=None, style="-",
-           reference: bool = False) -> None:
+           reference: bool = False, seeds=None) -> None:
     """Plot a cell's curve (``curves.plot_band``: IQM over seeds, 95 % stratified-bootstrap CI band clipped to
     the metric's range, thin per-seed lines) and add its numbers to ``rows`` (CURVE_FIELDS).
-    ``reference``: the cell drawn in grey behind the others (small multiples' baseline)."""
+    ``reference``: the cell drawn in grey behind the others (small multiples' baseline); ``seeds``: the
+    budget's seeds (the sweep's), so that seeds trained into the folder by another budget are left out."""
     from mbb_suite.experiments.curves import metric_range, plot_band
 
     limits = metric_range(column, cell, task)
     band = plot_band(ax, cell, column, series, REFERENCE if reference else colour, style, limits=limits,
-                     lw=1.3 if reference else 1.8, zorder=1 if reference else 2)
+                     lw=1.3 if reference else 1.8, zorder=1 if reference else 2, seeds=seeds)
     rows += [{"task": task, "series": series, "metric": column, "timesteps": int(s), "iqm": float(m),
               "ci_lo": float(a), "ci_hi": float(b), "seeds": band.seeds}
              for s, m, a, b in zip(band.steps, band.centre, band.lo, band.hi)]
@@ -244,7 +245,8 @@ def _finish(fig, title: str, out_dir: Path, name: str, budget: Budget, rows, fie
 
     target, name = name, budget.stem(name)
 
-    seeds_run = max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
+    counted = [int(r["seeds"]) for r in rows if str(r.get("seeds", "")).isdigit()]   # the seeds the rows read
+    seeds_run = max(counted, default=0) or max((len(list(Path(c).glob("seed*"))) for c in cells), default=0) or None
     label = budget.label_for(seeds_run)
     # wrapped to the figure's width: one panel must show it all
     fig.suptitle(wrap_title(f"{title} — {label}", fig.get_figwidth()), fontsize=9)

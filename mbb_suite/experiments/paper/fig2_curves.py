@@ -34,7 +34,7 @@ def fig2(results: Path, budget: Budget, workers=None) -> Path:
                 for variant in arms:
                     reference = small and variant == "baseline"   # in every panel, its rows recorded once
                     _curve(ax, [] if reference and k > 0 else rows, _cell_dir(sweep, task, "ppo", variant, 1.0),
-                           column, task, variant, COLOURS.get(variant), reference=reference)
+                           column, task, variant, COLOURS.get(variant), reference=reference, seeds=sweep.seeds)
                 steps_axis(ax)
                 ax.set_title(f"{task}, λ = 1" + (f": {arms[-1]}" if small else ""), fontsize=9)
                 if k == 0:

@@ -17,9 +17,10 @@ from mbb_suite.experiments.paper.common import (
 TRAJECTORY_FIELDS = ["variant", "run_seed", "episode", "seed", "outcome", "steps", "return"]
 
 
-def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
-    """``episodes`` episodes of every finished seed's final policy: ``[(run seed, EpisodeRecord)]``. One
-    seed's policy would hide what the others learned (the trap, for the baseline)."""
+def _trajectories(cell: Path, task, episodes: int, seed: int, seeds=None) -> list:
+    """``episodes`` episodes of every finished seed's final policy (``seeds``: of these seeds only):
+    ``[(run seed, EpisodeRecord)]``. One seed's policy would hide what the others learned (the trap, for
+    the baseline)."""
     from mbb_suite.experiments.policies import ModelPolicy
     from mbb_suite import envs
     from mbb_suite.experiments.episodes import run_episode
@@ -27,7 +28,8 @@ def _trajectories(cell: Path, task, episodes: int, seed: int) -> list:
     env = envs.make(task)
     out = []
     try:
-        runs = sorted((int(d.name[4:]), d) for d in cell.glob("seed*") if (d / "DONE").exists())
+        runs = sorted((int(d.name[4:]), d) for d in cell.glob("seed*") if (d / "DONE").exists()
+                      and (seeds is None or int(d.name[4:]) in set(seeds)))
         for run_seed, run in runs:
             policy = ModelPolicy(run)
             out += [(run_seed, run_episode(env, policy, seed=seed + k, index=k)) for k in range(episodes)]
@@ -53,7 +55,7 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
     for ax, column, title in ((axes[0], "success_rate", "goal rate"), (axes[1], "trap_rate", "trap rate")):
         for variant in sweep.variants:
             _curve(ax, rows, _cell_dir(sweep, task_name, "ppo", variant, lam), column, task_name, variant,
-                   COLOURS.get(variant))
+                   COLOURS.get(variant), seeds=sweep.seeds)
         steps_axis(ax)
         ax.set(ylabel=f"{title} (last 100 episodes)", title=f"{title}, λ = {lam:g}", ylim=(-0.05, 1.05))
         ax.grid(alpha=0.3)
@@ -62,7 +64,7 @@ def fig3(results: Path, budget: Budget, workers=None, episodes: int = 1) -> Path
     for ax, variant in zip(axes[2:], sweep.variants):
         cell = _cell_dir(sweep, task_name, "ppo", variant, lam)
         arena_axes(ax, task)
-        runs = _trajectories(cell, task, episodes, seed=30_000)
+        runs = _trajectories(cell, task, episodes, seed=30_000, seeds=sweep.seeds)
         for run_seed, ep in runs:
             p = task.position(ep.states)
             ax.plot(p[:, 0], p[:, 1], color=EVENT_COLOURS.get(ep.outcome, "#1f77b4"), lw=1.3)

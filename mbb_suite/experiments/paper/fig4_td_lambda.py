@@ -28,7 +28,7 @@ def fig4(results: Path, budget: Budget, workers=None) -> Path:
             ax = axes[r, k]
             for variant in sweep.variants:
                 _curve(ax, rows, _cell_dir(sweep, task, "ppo", variant, lam), "mean_return", task,
-                       _label(variant, lam), COLOURS.get(variant))
+                       _label(variant, lam), COLOURS.get(variant), seeds=sweep.seeds)
             steps_axis(ax)
             ax.set(title=f"{task}, λ = {lam:g}")
             if k == 0:

@@ -22,7 +22,7 @@ def fig7(results: Path, budget: Budget, workers=None) -> Path:
     for ax, task in zip(axes[0], sweep.tasks):
         for variant in sweep.variants:
             _curve(ax, rows, _cell_dir(sweep, task, "td3", variant, 1.0), "mean_return", task, variant,
-                   COLOURS.get(variant))
+                   COLOURS.get(variant), seeds=sweep.seeds)
         steps_axis(ax, "environment steps (1 TD3 iteration = 1000 steps)")
         ax.set(ylabel="average training return (last 100 episodes)", title=f"{task}: TD3")
         ax.grid(alpha=0.3)

@@ -17,11 +17,12 @@ TABLE_FIELDS = ["task", "variant", "seeds", "return_mean", "return_std", "succes
                 "success_iqm_high"]
 
 
-def final_scores(cell: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Per-seed final average return and success rate (the last progress row: last 100 episodes)."""
+def final_scores(cell: Path, seeds=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-seed final average return and success rate (the last progress row: last 100 episodes); ``seeds``:
+    only these seeds of the cell."""
     from mbb_suite.experiments.curves import load_cell
 
-    return load_cell(cell, "mean_return")[1][:, -1], load_cell(cell, "success_rate")[1][:, -1]
+    return load_cell(cell, "mean_return", seeds)[1][:, -1], load_cell(cell, "success_rate", seeds)[1][:, -1]
 
 
 def iqm_intervals(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple]:
@@ -47,7 +48,7 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
     for task in sweep.tasks:
         returns, successes = {}, {}
         for variant in sweep.variants:
-            returns[variant], successes[variant] = final_scores(_cell_dir(sweep, task, "ppo", variant, 1.0))
+            returns[variant], successes[variant] = final_scores(_cell_dir(sweep, task, "ppo", variant, 1.0), sweep.seeds)
         r_iqm = iqm_intervals({v: x[:, None] for v, x in returns.items()})
         s_iqm = iqm_intervals({v: x[:, None] for v, x in successes.items()})
         for v in sweep.variants:
