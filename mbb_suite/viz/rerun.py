@@ -14,7 +14,9 @@ Layout of a recording (all positions in world coordinates, metres, z up):
   ``arena/trap`` (when the task has one) and ``arena/start`` (the start box of the position
   coordinates); a goal with an angle window also gets ``arena/goal/heading`` (``Arrows3D``, the
   centre of the window) and ``arena/goal/tolerance`` (its two edges). The robot's own MuJoCo geoms
-  are ``robot/body/<geom>`` (boxes, cylinders, ellipsoids), static, in the robot's frame.
+  are ``robot/body/<geom>`` (boxes, cylinders, ellipsoids), static, in the robot's frame. A recording
+  of one policy across the arenas of a family (:mod:`mbb_suite.viz.arena_replay`) logs the ``arena/*``
+  entities at each episode's first tick instead (``_log_arena(..., tick=G_k)``): that episode's arena.
 * on the ``step`` timeline (sequence), one global counter for the whole file: episode ``k``
   occupies the ticks ``G_k + t`` for ``t = 0 .. T_k``, where ``T_k`` is the number of
   ``env.step`` calls of that episode and ``G_{k+1} = G_k + T_k + 1``. Tick ``G_k`` shows the reset
@@ -70,7 +72,7 @@ from mbb_suite.experiments.policies import make_policy
 from mbb_suite.experiments.episodes import EpisodeRecord, Policy, run_episode
 
 __all__ = [
-    "EpisodeRecord", "Policy", "TIMELINE", "poses", "run_episode",
+    "EpisodeRecord", "Policy", "TIMELINE", "obstacle_boxes", "poses", "run_episode",
     "write_recording", "record_episodes",
 ]
 
@@ -132,7 +134,8 @@ def poses(task: task_lib.Task, states: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 # --- static logging -----------------------------------------------------------------------------------
 
-def _log_region(rec: rr.RecordingStream, task: task_lib.Task, path: str, region: task_lib.Region, color) -> None:
+def _log_region(rec: rr.RecordingStream, task: task_lib.Task, path: str, region: task_lib.Region, color,
+                static: bool = True) -> None:
     if region.is_disc:
         if task.robot.plane == "xy":
             center, rotation = _to_world(task, region.center, 0.5 * _REGION_THICKNESS), [0.0, 0.0, 0.0, 1.0]
@@ -140,7 +143,7 @@ def _log_region(rec: rr.RecordingStream, task: task_lib.Task, path: str, region:
             s = np.sqrt(0.5)
             center, rotation = _to_world(task, region.center, 0.0), [-s, 0.0, 0.0, s]
         rec.log(path, rr.Cylinders3D(lengths=[_REGION_THICKNESS], radii=[region.radius], centers=[center],
-                                     quaternions=[rotation], colors=[color], fill_mode="solid"), static=True)
+                                     quaternions=[rotation], colors=[color], fill_mode="solid"), static=static)
         size = region.radius
     else:
         low = np.maximum(region.low, task.arena_low)
@@ -148,38 +151,55 @@ def _log_region(rec: rr.RecordingStream, task: task_lib.Task, path: str, region:
         third = (0.0, _REGION_THICKNESS) if task.robot.plane == "xy" else _off_plane(task)
         center, half = _box_3d(task, low, high, third)
         rec.log(path, rr.Boxes3D(centers=[center], half_sizes=[half], colors=[color],
-                                 fill_mode=rr.components.FillMode.TransparentFillMajorWireframe), static=True)
+                                 fill_mode=rr.components.FillMode.TransparentFillMajorWireframe), static=static)
         size = 0.5 * float(np.min(high - low))
     if region.angle_center is not None:
         origin = _to_world(task, region.reference, 2 * _REGION_THICKNESS if task.robot.plane == "xy" else 0.0)
         rec.log(f"{path}/heading", rr.Arrows3D(origins=[origin], vectors=[size * _angle_direction(task, region.angle_center)],
-                                              colors=[color]), static=True)
+                                              colors=[color]), static=static)
         edges = [[origin, origin + size * _angle_direction(task, region.angle_center + sign * region.angle_tolerance)]
                  for sign in (-1.0, 1.0)]
-        rec.log(f"{path}/tolerance", rr.LineStrips3D(edges, colors=[color]), static=True)
+        rec.log(f"{path}/tolerance", rr.LineStrips3D(edges, colors=[color]), static=static)
 
 
-def _log_arena(rec: rr.RecordingStream, task: task_lib.Task) -> None:
+def obstacle_boxes(task: task_lib.Task) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """World centres ``(n, 3)``, half sizes ``(n, 3)`` and names of ``task.obstacles`` (``arena/obstacles``)."""
+    boxes = [_box_3d(task, box.low, box.high, _off_plane(task)) for box in task.obstacles]
+    return (np.array([c for c, _ in boxes]).reshape(-1, 3), np.array([h for _, h in boxes]).reshape(-1, 3),
+            [box.name for box in task.obstacles])
+
+
+def _log_arena(rec: rr.RecordingStream, task: task_lib.Task, tick: int | None = None) -> None:
+    """The arena of ``task``: static (``tick`` None), or from tick ``tick`` of the ``step`` timeline on
+    (a recording whose episodes play in different arenas: each episode's arena replaces the one before;
+    an entity the new arena lacks, e.g. a trap, is cleared)."""
+    static = tick is None
+    if not static:
+        rec.set_time(TIMELINE, sequence=int(tick))
     third = _off_plane(task)
     walls = scene.wall_boxes(task)
     boxes = [_box_3d(task, low, high, third) for low, high in walls.values()]
     rec.log("arena/walls", rr.Boxes3D(centers=[c for c, _ in boxes], half_sizes=[h for _, h in boxes],
-                                      labels=list(walls), colors=[_WALL], fill_mode="solid"), static=True)
-    boxes = [_box_3d(task, box.low, box.high, third) for box in task.obstacles]
-    rec.log("arena/obstacles", rr.Boxes3D(centers=np.array([c for c, _ in boxes]).reshape(-1, 3),
-                                          half_sizes=np.array([h for _, h in boxes]).reshape(-1, 3),
-                                          labels=[box.name for box in task.obstacles], colors=[_OBSTACLE],
-                                          fill_mode="solid"), static=True)
+                                      labels=list(walls), colors=[_WALL], fill_mode="solid"), static=static)
+    centers, halves, names = obstacle_boxes(task)
+    rec.log("arena/obstacles", rr.Boxes3D(centers=centers, half_sizes=halves, labels=names, colors=[_OBSTACLE],
+                                          fill_mode="solid"), static=static)
     if task.robot.plane == "xy":
         t = task.wall_thickness
         center, half = _box_3d(task, task.arena_low - t, task.arena_high + t, (-0.01, 0.0))
         rec.log("arena/floor", rr.Boxes3D(centers=[center], half_sizes=[half], colors=[_FLOOR], fill_mode="solid"),
-                static=True)
+                static=static)
     pos = list(task.robot.position_index)
-    _log_region(rec, task, "arena/start", task_lib.Region(low=task.start_low[pos], high=task.start_high[pos]), _START)
-    _log_region(rec, task, "arena/goal", task.goal, _GOAL)
-    if task.trap is not None:
-        _log_region(rec, task, "arena/trap", task.trap, _TRAP)
+    start = task_lib.Region(low=task.start_low[pos], high=task.start_high[pos])
+    for path, region, color in (("arena/start", start, _START), ("arena/goal", task.goal, _GOAL),
+                                ("arena/trap", task.trap, _TRAP)):
+        if region is not None:
+            _log_region(rec, task, path, region, color, static=static)
+        if not static and (region is None or region.angle_center is None):   # not the previous arena's
+            for entity in ([path] if region is None else [f"{path}/heading", f"{path}/tolerance"]):
+                rec.log(entity, rr.Clear(recursive=True))
+    if not static:
+        rec.reset_time()
 
 
 def _geom_color(model: mujoco.MjModel, g: int):
@@ -225,7 +245,7 @@ def _log_robot_body(rec: rr.RecordingStream, env: MBBEnv) -> None:
 # --- per-episode logging ------------------------------------------------------------------------------
 
 def _log_episode(rec: rr.RecordingStream, task: task_lib.Task, ep: EpisodeRecord, offset: int,
-                 predicted: np.ndarray | None) -> None:
+                 predicted: np.ndarray | None, where: str = "") -> None:
     frames = ep.steps + 1
     ticks = offset + np.arange(frames)
     frame_index = [rr.TimeColumn(TIMELINE, sequence=ticks)]
@@ -273,7 +293,7 @@ def _log_episode(rec: rr.RecordingStream, task: task_lib.Task, ep: EpisodeRecord
                      columns=rr.LineStrips3D.columns(strips=[translation], labels=[f"episode {ep.index}"],
                                                      colors=[_PATH]))
     level = "INFO" if ep.outcome in ("goal", "trap") else "WARN"
-    text = f"episode {ep.index} (seed {ep.seed}): {ep.outcome} after {ep.steps} steps, return {ep.total_reward:g}"
+    text = f"episode {ep.index}{where} (seed {ep.seed}): {ep.outcome} after {ep.steps} steps, return {ep.total_reward:g}"
     rec.send_columns("events", indexes=[rr.TimeColumn(TIMELINE, sequence=ticks[-1:])],
                      columns=rr.TextLog.columns(text=[text], level=[level]))
 
