@@ -406,7 +406,7 @@ def test_the_checks_catch_broken_commands():
     assert check_shell_line("mbb-suite train --tsk car")                         # unknown option
     assert check_shell_line("mbb-suite train --task car --time 100")             # abbreviated option
     assert check_shell_line("mbb-suite trian --task car")                        # unknown command
-    assert check_shell_line("mbb-suite vi")                                      # missing --task
+    assert check_shell_line("mbb-suite archive materialise x")                   # missing --out (a required option)
     assert check_shell_line("mbb-suite figure fig9")                             # bad choice
     assert check_shell_line("mbb-suite sweep x.toml [--backend local|rey]")      # bad alternative
     assert check_shell_line("mbb-suite train --task car [--timestep N]")        # unknown synopsis option
