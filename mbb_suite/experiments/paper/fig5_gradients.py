@@ -157,13 +157,10 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
     n_steps = (sweep.overrides.get("ppo") or {}).get("n_steps", 1024)
     iterations = sweep.snapshot_iterations
     chosen = choose_trap_and_goal_runs(sweep, max(iterations), n_steps)
-    fig, axes = _subplots(2, len(iterations), (4.2, 3.6), sharey=True)
     rows = []
-    styles = {"mbb_est_vs_baseline_gt": ("#1f77b4", "-"), "baseline_est_vs_baseline_gt": ("#d62728", "-"),
-              "mbb_est_vs_mbb_gt": ("#1f77b4", "--"), "baseline_est_vs_mbb_gt": ("#d62728", "--")}
-    for i, kind in enumerate(("trap", "goal")):
+    for kind in ("trap", "goal"):
         run = chosen[kind]
-        for j, iteration in enumerate(iterations):
+        for iteration in iterations:
             model = MBBPPO.load(run["run"] / "snapshots" / f"iter{iteration:03d}.zip", device="cpu")
             vm = model_vm(model, task)
             data = collect_samples(model, task, samples, seed=40_000 + iteration)
@@ -175,28 +172,48 @@ def fig5(results: Path, budget: Budget, workers=None, samples: int | None = None
             goal_rate = float(np.mean(events == "goal")) if len(events) else math.nan
             trap_rate = float(np.mean(events == "trap")) if len(events) else math.nan
             train_goal, train_trap = _rates_at(run["run"], iteration * n_steps)
-            ax = axes[i, j]
-            curve = cosine_curves(grads, minibatch, seed=iteration)
-            for pair, (colour, style) in styles.items():
-                pts = [r for r in curve if r["pair"] == pair]
-                ax.plot([r["log2_n"] for r in pts], [r["cosine"] for r in pts], style, color=colour, marker=".",
-                        label=_pair_label(pair))
-            for r in curve:
+            for r in cosine_curves(grads, minibatch, seed=iteration):
                 rows.append({"policy": kind, "run": f"{run['variant']}/{run['run'].name}", "iteration": iteration,
                              "train_goal_rate": train_goal, "train_trap_rate": train_trap,
                              "sample_goal_rate": goal_rate, "sample_trap_rate": trap_rate, **r})
-            ax.set(title=f"π_{'Tr' if kind == 'trap' else 'G'}^{iteration} ({run['variant']} {run['run'].name}): "
-                         f"goal {goal_rate:.2f}, trap {trap_rate:.2f}", xlabel="log2 sample size", ylim=(-0.2, 1.05))
-            ax.title.set_fontsize(8)
-            ax.grid(alpha=0.3)
-        axes[i, 0].set_ylabel(f"{kind}-reaching policy: cosine similarity")
-    # proxy artists, long handles, no markers: each entry shows its colour and its line style (solid: vs the
-    # baseline's GT, dashed: vs MBB's GT), which a short handle with a marker on it hides
-    from matplotlib.lines import Line2D
-
-    handles = [Line2D([], [], color=colour, ls=style, lw=1.8) for colour, style in styles.values()]
-    axes[0, 0].legend(handles, [_pair_label(p) for p in styles], fontsize=7, handlelength=3.5)
+    fig = draw(rows)
     title = f"Fig. 5: gradient estimates vs full-sample gradients, {samples} samples, λ = {lam:g}"
     chosen_meta = {k: {**v, "run": str(v["run"])} for k, v in chosen.items()}
     return _finish(fig, title, results / "figures", "fig5", budget, rows, FIG5_FIELDS, started, _cells_of([sweep]),
                    {"chosen_runs": chosen_meta, "samples": samples})
+
+
+STYLES = {"mbb_est_vs_baseline_gt": ("#1f77b4", "-"), "baseline_est_vs_baseline_gt": ("#d62728", "-"),
+          "mbb_est_vs_mbb_gt": ("#1f77b4", "--"), "baseline_est_vs_mbb_gt": ("#d62728", "--")}
+
+
+def draw(rows: list[dict]):
+    """fig5's panels from its rows (FIG5_FIELDS, as the CSV holds them): one row of panels per policy (trap,
+    goal), one column per snapshot iteration, the four pairs' cosine curves; the y axis shared and wide
+    enough for the lowest cosine (none is cut)."""
+    iterations = sorted({int(r["iteration"]) for r in rows})
+    fig, axes = _subplots(2, len(iterations), (4.2, 3.6), sharey=True)
+    for i, kind in enumerate(("trap", "goal")):
+        for j, iteration in enumerate(iterations):
+            mine = [r for r in rows if r["policy"] == kind and int(r["iteration"]) == iteration]
+            ax = axes[i, j]
+            for pair, (colour, style) in STYLES.items():
+                pts = [r for r in mine if r["pair"] == pair]
+                ax.plot([int(r["log2_n"]) for r in pts], [float(r["cosine"]) for r in pts], style, color=colour,
+                        marker=".", label=_pair_label(pair))
+            if mine:
+                r = mine[0]
+                ax.set_title(f"π_{'Tr' if kind == 'trap' else 'G'}^{iteration} ({r['run'].replace('/', ' ')}): goal "
+                             f"{float(r['sample_goal_rate']):.2f}, trap {float(r['sample_trap_rate']):.2f}", fontsize=8)
+            ax.set_xlabel("log2 sample size")
+            ax.grid(alpha=0.3)
+        axes[i, 0].set_ylabel(f"{kind}-reaching policy: cosine similarity")
+    low = min((float(r["cosine"]) for r in rows), default=0.0)
+    axes[0, 0].set_ylim(min(-0.2, low - 0.05), 1.05)       # shared: every panel, nothing cut
+    # proxy artists, long handles, no markers: each entry shows its colour and its line style (solid: vs the
+    # baseline's GT, dashed: vs MBB's GT), which a short handle with a marker on it hides
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colour, ls=style, lw=1.8) for colour, style in STYLES.values()]
+    axes[0, 0].legend(handles, [_pair_label(p) for p in STYLES], fontsize=7, handlelength=3.5)
+    return fig
