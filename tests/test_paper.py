@@ -169,6 +169,7 @@ def test_table1_of_one_task_leaves_out_the_all_panel(quick, monkeypatch):
 
     fig = _drawn(monkeypatch, quick, "table1", Budget(quick=True, tasks=("car",)))
     assert [ax.get_title() for ax in fig.axes] == ["car"]
+    assert {r["task"] for r in _rows(quick, "table1_car")[1]} == {"car"}   # nor its rows repeat it
     fig = _drawn(monkeypatch, quick, "table1")
     assert [ax.get_title() for ax in fig.axes] == ["car", "quadrotor", "all"]
 

@@ -59,11 +59,12 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
                          "return_iqm": r_iqm[v][0], "return_iqm_low": r_iqm[v][1], "return_iqm_high": r_iqm[v][2],
                          "success_iqm": s_iqm[v][0], "success_iqm_low": s_iqm[v][1],
                          "success_iqm_high": s_iqm[v][2]})
-    n = min(len(x) for xs in success_by_variant.values() for x in xs)
-    overall = iqm_intervals({v: np.stack([x[:n] for x in xs], axis=1) for v, xs in success_by_variant.items()})
-    for v, (point, low, high) in overall.items():
-        rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
-                     "success_iqm_high": high})   # returns have no common scale across tasks: left empty
+    if len(sweep.tasks) > 1:   # one task: "all" would repeat it (its rows, its panel)
+        n = min(len(x) for xs in success_by_variant.values() for x in xs)
+        overall = iqm_intervals({v: np.stack([x[:n] for x in xs], axis=1) for v, xs in success_by_variant.items()})
+        for v, (point, low, high) in overall.items():
+            rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
+                         "success_iqm_high": high})   # returns have no common scale across tasks: left empty
     out_dir = results / "figures"
     markdown = out_dir / f"{budget.stem('table1')}.md"   # as _finish names the rest
     _markdown_table(markdown, rows, budget)
