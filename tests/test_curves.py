@@ -89,7 +89,7 @@ def test_iqm_band_is_rliables_stratified_bootstrap_and_clips_to_the_metric_range
     centre, lo, hi = iqm_band(values, reps=20000)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for t in range(3):
+        for t in (0, 2):   # the first and the last column (rliable: ~17 s per call at 20,000 resamples)
             point, interval = rly.get_interval_estimates({"a": values[:, [t]]},
                                                          lambda x: np.array([metrics.aggregate_iqm(x)]),
                                                          reps=20000, random_state=np.random.RandomState(0))

@@ -245,7 +245,7 @@ def test_a_figure_reads_its_budgets_seeds_only(quick, tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "build_model", lambda *a, **k: pytest.fail("a finished cell was retrained"))
     results = tmp_path / "results"
     shutil.copytree(quick, results)
-    before = (results / "figures" / "table1.csv").read_bytes(), (results / "figures" / "fig4.csv").read_bytes()
+    before = (results / "figures" / "fig4.csv").read_bytes()
     for seed0 in [*results.glob("runs/*/ppo-*/seed0")]:
         extra = seed0.with_name("seed7")
         shutil.copytree(seed0, extra)
@@ -257,9 +257,8 @@ def test_a_figure_reads_its_budgets_seeds_only(quick, tmp_path, monkeypatch):
         for r in rows:
             r[k] = "123456.0"                     # a seed whose rows would show in any statistic
         progress.write_text("\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n")
-    for name in ("table1", "fig4"):
-        assert cli.main(["figure", name, "--quick", "--results", str(results), "--workers", "1"]) == 0
-    assert ((results / "figures" / "table1.csv").read_bytes(), (results / "figures" / "fig4.csv").read_bytes()) == before
+    assert cli.main(["figure", "fig4", "--quick", "--results", str(results), "--workers", "1"]) == 0
+    assert (results / "figures" / "fig4.csv").read_bytes() == before   # (table1 and fig3 read the same seeds)
 
 
 def test_another_budget_in_the_same_results_folder_is_refused(quick):

@@ -44,13 +44,14 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
     """Final return and success per variant and task (fig2's runs): mean +- std, IQM [95 % CI]."""
     started = time.time()
     (sweep,) = run_sweeps("fig2", budget, results, workers)
+    reps = 200 if budget.quick else 2000   # QUICK is a pipeline check: rliable's bootstrap is ~1-5 s per call
     rows, success_by_variant = [], {}
     for task in sweep.tasks:
         returns, successes = {}, {}
         for variant in sweep.variants:
             returns[variant], successes[variant] = final_scores(_cell_dir(sweep, task, "ppo", variant, 1.0), sweep.seeds)
-        r_iqm = iqm_intervals({v: x[:, None] for v, x in returns.items()})
-        s_iqm = iqm_intervals({v: x[:, None] for v, x in successes.items()})
+        r_iqm = iqm_intervals({v: x[:, None] for v, x in returns.items()}, reps)
+        s_iqm = iqm_intervals({v: x[:, None] for v, x in successes.items()}, reps)
         for v in sweep.variants:
             success_by_variant.setdefault(v, []).append(successes[v])
             rows.append({"task": task, "variant": v, "seeds": len(returns[v]),
@@ -61,7 +62,8 @@ def table1(results: Path, budget: Budget, workers=None) -> Path:
                          "success_iqm_high": s_iqm[v][2]})
     if len(sweep.tasks) > 1:   # one task: "all" would repeat it (its rows, its panel)
         n = min(len(x) for xs in success_by_variant.values() for x in xs)
-        overall = iqm_intervals({v: np.stack([x[:n] for x in xs], axis=1) for v, xs in success_by_variant.items()})
+        overall = iqm_intervals({v: np.stack([x[:n] for x in xs], axis=1) for v, xs in success_by_variant.items()},
+                                reps)
         for v, (point, low, high) in overall.items():
             rows.append({"task": "all", "variant": v, "seeds": n, "success_iqm": point, "success_iqm_low": low,
                          "success_iqm_high": high})   # returns have no common scale across tasks: left empty
