@@ -220,6 +220,11 @@ def test_cli_json_reports_vi_seconds_and_greedy_success(capsys):
     assert summary["rejections"] == {"placement": 0, "no path": 0}
     print(f"car VI seconds per arena: {[round(r['vi_seconds'], 3) for r in rows]} "
           f"(the first includes loading numba's kernels)")
+    # `vi --family F --split S --n N` precomputes the same arenas (cached now: nothing solved again)
+    assert cli.main(["vi", "--family", "car_arenas", "--split", "test", "--n", "3"]) == 0
+    assert "3 arenas" in capsys.readouterr().out
+    assert cli.main(["vi", "--family", "car_arenas", "--split", "test"]) == 2   # --n missing
+    assert "--split and --n" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -246,3 +246,5 @@ def test_arena_cells_archive_and_the_figure_rebuilds_from_the_archive(quick_run,
     assert archive.verify() == []
     arenas_archived.rebuild_registered("docs/img/arenas/arenas", tmp_path / "registered", progress=False)
     assert (tmp_path / "registered" / "figures" / "arenas.csv").read_bytes() == csv_bytes
+    assert cli.main(["figure", "all", "--from-archive", "--results", str(tmp_path / "all")]) == 0
+    assert (tmp_path / "all" / "figures" / "arenas.csv").read_bytes() == csv_bytes

@@ -274,6 +274,8 @@ def test_iqm_intervals_match_a_trimmed_mean_and_bracket_it():
         assert point == pytest.approx(stats.trim_mean(scores[k][:, 0], 0.25))
         assert low < point < high
     assert out["b"][1] > out["a"][2]   # separated by two standard deviations
+    # the same scores give the same CI, in another call and beside other keys (rliable's did not)
+    assert paper.iqm_intervals({"a": scores["a"]}, reps=500) == {"a": out["a"]}
 
 
 def test_cosine_curves_of_identical_advantages_coincide_and_converge():

@@ -71,6 +71,10 @@ def add_vi_parser(subparsers) -> argparse.ArgumentParser:
                    help="an arena family (tasks/families/, or a family .toml) instead of --task; needs --arena")
     p.add_argument("--arena", type=int, default=None,
                    help="with --family: the arena id (train 0 .. 2^20 - 1, test from 2^20)")
+    p.add_argument("--split", choices=["train", "test"], default=None,
+                   help="with --family and --n (no --arena): precompute the V^M of the split's first N accepted "
+                        "arenas into the arena cache (as `mbb-suite arenas --precompute`)")
+    p.add_argument("--n", type=int, default=None, help="with --family --split: how many accepted arenas")
     p.add_argument("--grid", type=_grid_arg, default=None, help="grid sizes per state axis, e.g. 101,101,72")
     p.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
                    help=f"RL discount per env step (default {DEFAULT_GAMMA}, PPO; TD3 uses 0.99)")
@@ -86,12 +90,21 @@ def add_vi_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_vi(args: argparse.Namespace) -> int:
-    from mbb_suite.io.checks import check_int, check_number
+    from mbb_suite.io.checks import UserError, check_int, check_number
 
     check_number("--gamma", args.gamma, 0.0, 1.0, low_open=True)
     check_int("--max-sweeps", getattr(args, "max_sweeps", None), 1, optional=True)
     from mbb_suite import paths
 
+    split, n = getattr(args, "split", None), getattr(args, "n", None)
+    if split is not None or n is not None:          # precompute a split's arenas (docs/tasks.md, arena families)
+        if getattr(args, "family", None) is None or getattr(args, "arena", None) is not None or split is None or n is None:
+            raise UserError("--split and --n: give both, with --family and without --arena (the V^M of the split's "
+                            "first N accepted arenas)")
+        from mbb_suite.vi.arenas_cli import run_arenas
+
+        return run_arenas(argparse.Namespace(family=args.family, split=split, n=n, episodes=0, precompute=True,
+                                             json=False, quiet=False))
     task, cached = _task_of(args)
     out = paths.output_path(args.out, f"vi_{task.name}.npz", getattr(args, "force", False))
     settings = read_settings(task, args.grid)

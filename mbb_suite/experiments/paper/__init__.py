@@ -35,6 +35,7 @@ package re-exports their public names (``paper.fig5``, ``paper.cosine_curves``, 
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
@@ -144,9 +145,16 @@ def _run_figure(args) -> int:
                 print(f"{name}: skipped ({entry['why']})")
                 continue
             started = time.time()
-            report = arenas_archived.rebuild_registered(name, Path(args.results), args.archive, progress=False)
+            # each registered arena figure in its own results folder (two budgets' cells share folder names),
+            # then its files copied into RESULTS/figures under the registered name (arenas, arenas_153k, ...)
+            own = Path(args.results) / "arenas_from_archive" / Path(name).name
+            report = arenas_archived.rebuild_registered(name, own, args.archive, progress=False)
+            figures = Path(args.results) / "figures"
+            figures.mkdir(parents=True, exist_ok=True)
+            for ext in ("png", "csv", "json"):
+                shutil.copyfile(own / "figures" / f"{report['figure']}.{ext}", figures / f"{Path(name).name}.{ext}")
             rebuilt += 1
-            print(f"{name}: wrote {Path(args.results) / 'figures' / report['figure']}.png/.csv/.json "
+            print(f"{name}: wrote {figures / Path(name).name}.png/.csv/.json "
                   f"({time.time() - started:.0f} s, {report['budget']})")
         if not rebuilt:
             raise UserError(f"figure all --from-archive: no figure of this budget ({budget.label}) has its cells in "

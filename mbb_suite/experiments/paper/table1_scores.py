@@ -1,5 +1,5 @@
 """table1: final return and success per variant and task over fig2's cells: mean +- std and IQM with
-95 % stratified-bootstrap CIs (rliable), plus the IQM success over both tasks; also ``table1.md``.
+95 % stratified-bootstrap CIs (rliable's method, seeded), plus the IQM success over both tasks; also ``table1.md``.
 """
 
 from __future__ import annotations
@@ -26,25 +26,37 @@ def final_scores(cell: Path, seeds=None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def iqm_intervals(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple]:
-    """IQM and its 95 % stratified-bootstrap CI (rliable) per key; ``scores[k]`` is (runs x tasks)."""
-    import warnings
+    """IQM and its 95 % stratified-bootstrap percentile CI per key; ``scores[k]`` is (runs x tasks): each
+    task's runs resampled on their own, the IQM (``scipy.stats.trim_mean(.., 0.25)`` of all resampled
+    scores, rliable's ``aggregate_iqm``) of each of ``reps`` resamples. rliable's own
+    ``get_interval_estimates`` (through arch) draws other resamples in every process whatever
+    ``random_state`` it is given, so the same cells gave other CIs; here each key's resamples come
+    from a generator seeded by ``seed`` and the key's name: the same scores give the same CI, whichever
+    other keys are asked for."""
+    import zlib
 
-    from rliable import library as rly
-    from rliable import metrics
+    from scipy import stats
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)   # arch's RandomState deprecation notice
-        point, interval = rly.get_interval_estimates(
-            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-            random_state=np.random.RandomState(seed))
-    return {k: (float(point[k][0]), float(interval[k][0, 0]), float(interval[k][1, 0])) for k in scores}
+    out = {}
+    for key, values in scores.items():
+        x = np.asarray(values, dtype=float)
+        if x.ndim != 2 or not x.size:
+            raise ValueError(f"scores[{key!r}]: expected a non-empty (runs x tasks) array, got shape {x.shape}")
+        runs, tasks = x.shape
+        rng = np.random.default_rng([seed, zlib.crc32(str(key).encode())])
+        idx = rng.integers(0, runs, size=(reps, runs, tasks))
+        resampled = np.take_along_axis(np.broadcast_to(x, (reps, runs, tasks)), idx, axis=1)
+        boot = stats.trim_mean(resampled.reshape(reps, -1), 0.25, axis=1)
+        low, high = np.percentile(boot, [2.5, 97.5])
+        out[key] = (float(stats.trim_mean(x.ravel(), 0.25)), float(low), float(high))
+    return out
 
 
 def table1(results: Path, budget: Budget, workers=None) -> Path:
     """Final return and success per variant and task (fig2's runs): mean +- std, IQM [95 % CI]."""
     started = time.time()
     (sweep,) = run_sweeps("fig2", budget, results, workers)
-    reps = 200 if budget.quick else 2000   # QUICK is a pipeline check: rliable's bootstrap is ~1-5 s per call
+    reps = 200 if budget.quick else 2000   # QUICK is a pipeline check
     rows, success_by_variant = [], {}
     for task in sweep.tasks:
         returns, successes = {}, {}
