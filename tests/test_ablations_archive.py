@@ -121,3 +121,16 @@ def test_the_committed_batched_table_rebuilds_from_the_shipped_archive(tmp_path)
     shipped = committed.read_text().splitlines()
     assert lines[0] == shipped[0] and len(lines) == 3
     assert all(line in shipped for line in lines[1:])
+
+
+def test_compare_cis_are_seeded():
+    """compare's printed final CIs are the same in every run (rliable's, through arch, were not)."""
+    import numpy as np
+    from scipy.stats import trim_mean
+
+    from mbb_suite.experiments.compare import iqm_ci
+
+    x = np.random.default_rng(3).normal(size=(7, 2))
+    a, b = iqm_ci(x), iqm_ci(x.copy())
+    assert all(np.array_equal(u, v) for u, v in zip(a, b))
+    assert np.allclose(a[0], trim_mean(x, 0.25, axis=0)) and (a[1] <= a[0]).all() and (a[0] <= a[2]).all()

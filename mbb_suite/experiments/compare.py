@@ -158,31 +158,19 @@ def _grid(runs, column: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def iqm_ci(scores: np.ndarray, reps: int = REPS, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """IQM over seeds (axis 0) with its 95 % stratified-bootstrap CI, per column: ``(point, low, high)``."""
+    """IQM over seeds (axis 0) with its 95 % bootstrap percentile CI, per column: ``(point, low, high)``.
+    With one task this is rliable's stratified bootstrap; it is done here with a generator seeded by
+    ``seed`` because rliable's ``get_interval_estimates`` (through arch) draws other resamples in every
+    process whatever ``random_state`` it is given, so the same runs printed other CIs."""
     from scipy.stats import trim_mean
 
     scores = np.asarray(scores, dtype=float)
     if scores.ndim == 1:
         scores = scores[:, None]
-
-    def metric(x):
-        return trim_mean(x.reshape(x.shape[0] * x.shape[1], -1) if x.ndim == 3 else x, 0.25, axis=0)
-
-    try:
-        import warnings
-
-        from rliable import library as rly
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)   # arch's RandomState notice
-            point, interval = rly.get_interval_estimates({"s": scores[:, None, :]}, metric, reps=reps,
-                                                         random_state=np.random.RandomState(seed))
-        return point["s"], interval["s"][0], interval["s"][1]
-    except ImportError:   # a percentile bootstrap over seeds: for one task, the same resampling
-        rng = np.random.default_rng(seed)
-        idx = rng.integers(0, len(scores), (reps, len(scores)))
-        stats = trim_mean(scores[idx], 0.25, axis=1)
-        return metric(scores), np.percentile(stats, 2.5, axis=0), np.percentile(stats, 97.5, axis=0)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(scores), (reps, len(scores)))
+    stats = trim_mean(scores[idx], 0.25, axis=1)
+    return trim_mean(scores, 0.25, axis=0), np.percentile(stats, 2.5, axis=0), np.percentile(stats, 97.5, axis=0)
 
 
 def _finals(runs) -> dict:
