@@ -64,14 +64,15 @@ def test_ids_and_splits_are_disjoint_and_arenas_differ():
     assert again.hash == train[2].hash
 
 
-def test_the_same_id_is_the_same_arena_in_another_process():
-    ids = [0, 7, 2**20 + 3]
-    fam = families.load_family("car_arenas")
+@pytest.mark.parametrize("family, ids, hashseed", [("car_arenas", [0, 7, 2**20 + 3], "123"),
+                                                   ("quadrotor_arenas", [0, 5, 2**20 + 2], "7")])
+def test_the_same_id_is_the_same_arena_in_another_process(family, ids, hashseed):
+    fam = families.load_family(family)
     here = [families.arena(fam, i).hash for i in ids]
-    code = ("from mbb_suite.task import families as F; f = F.load_family('car_arenas'); "
+    code = (f"from mbb_suite.task import families as F; f = F.load_family({family!r}); "
             f"print(' '.join(F.arena(f, i).hash for i in {ids}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONHASHSEED": "123"})
+                         env={**os.environ, "PYTHONHASHSEED": hashseed})
     assert out.stdout.split() == here
 
 

@@ -10,8 +10,6 @@ id's ``family`` keyword. The greedy VI policy's success on the shipped grid is t
 
 import json
 import os
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -70,15 +68,7 @@ def test_layouts_keep_the_generator_rules_and_splits_are_disjoint():
     assert families.arena(fam, 3).hash == families.arena(fam, 3).hash
 
 
-def test_the_same_id_is_the_same_arena_in_another_process():
-    ids = [0, 5, 2**20 + 2]
-    fam = families.load_family("quadrotor_arenas")
-    here = [families.arena(fam, i).hash for i in ids]
-    code = ("from mbb_suite.task import families as F; f = F.load_family('quadrotor_arenas'); "
-            f"print(' '.join(F.arena(f, i).hash for i in {ids}))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONHASHSEED": "7"})
-    assert out.stdout.split() == here
+# the same id, the same arena in another process: tests/test_arenas.py (parametrized over both families)
 
 
 def test_bad_generator_fields_are_named(tmp_path):

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import uuid
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -148,33 +147,16 @@ def write_arena_recording(env, episodes: Sequence[tuple[Any, EpisodeRecord]], ou
                           name: str) -> Path:
     """Write ``(task, episode)`` pairs (each episode played in the arena of its task) to ``out`` (layout:
     module doc); ``env`` is an arena env of the family, for the robot's geoms."""
-    import rerun as rr
+    from mbb_suite.viz.rerun import _check_predicted, _log_arena, _log_episode, _log_robot_body, recording
 
-    from mbb_suite.viz.rerun import _blueprint, _check_predicted, _log_arena, _log_episode, _log_robot_body
-
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp"
-    rec = rr.RecordingStream("mbb_suite", recording_id=uuid.uuid4())
-    try:
-        series = sorted({s for _, ep in episodes for s in (ep.scalars or {})})
-        rec.save(tmp, default_blueprint=_blueprint(series))
-        rec.send_recording_name(name)
-        rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    with recording(out, sorted({s for _, ep in episodes for s in (ep.scalars or {})}), name) as rec:
         _log_robot_body(rec, env)
         offset = 0
         for task, ep in episodes:
             _log_arena(rec, task, tick=offset)
             _log_episode(rec, task, ep, offset, _check_predicted(task, ep.plans, ep), where=f" in {task.name}")
             offset += ep.steps + 1
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, out)
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
-    return out
+    return Path(out)
 
 
 def record_arena_episodes(family, policy, out: "str | os.PathLike", split: str = "test", n: int | None = None,

@@ -55,6 +55,7 @@ settings to ``~/.config/rerun/analytics.json`` (and pending events under ``~/.lo
 
 from __future__ import annotations
 
+import contextlib
 import os
 import uuid
 from pathlib import Path
@@ -339,6 +340,29 @@ def _blueprint(series: Sequence[str] = ()) -> rrb.Blueprint:
     )
 
 
+@contextlib.contextmanager
+def recording(out: "str | os.PathLike", series: Sequence[str], name: str):
+    """A Rerun recording stream saving to ``out`` atomically (a temporary file in the same folder, renamed
+    when the block ends; removed if it raises), with the layout's blueprint for ``series`` (the episode
+    scalars' names), ``name`` and the world's axes logged."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp"   # same directory: os.replace is atomic
+    rec = rr.RecordingStream("mbb_suite", recording_id=uuid.uuid4())
+    try:
+        rec.save(tmp, default_blueprint=_blueprint(list(series)))
+        rec.send_recording_name(name)
+        rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        yield rec
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, out)
+    except BaseException:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_recording(env: MBBEnv, episodes: Sequence[EpisodeRecord], out: str | os.PathLike,
                     predicted_paths: Sequence[np.ndarray | None] | None = None, *,
                     name: str | None = None) -> Path:
@@ -353,29 +377,15 @@ def write_recording(env: MBBEnv, episodes: Sequence[EpisodeRecord], out: str | o
         raise ValueError(f"predicted_paths must have one entry per episode ({len(episodes)}), got {len(predicted_paths)}")
     checked = [_check_predicted(task, predicted_paths[i] if predicted_paths is not None else None, ep)
                for i, ep in enumerate(episodes)]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp"   # same directory: os.replace is atomic
-    rec = rr.RecordingStream("mbb_suite", recording_id=uuid.uuid4())
-    try:
-        series = sorted({name for ep in episodes for name in (ep.scalars or {})})
-        rec.save(tmp, default_blueprint=_blueprint(series))
-        rec.send_recording_name(name or f"{task.name}: {len(episodes)} episode(s)")
-        rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    with recording(out, sorted({s for ep in episodes for s in (ep.scalars or {})}),
+                   name or f"{task.name}: {len(episodes)} episode(s)") as rec:
         _log_arena(rec, task)
         _log_robot_body(rec, env)
         offset = 0
         for ep, predicted in zip(episodes, checked):
             _log_episode(rec, task, ep, offset, predicted)
             offset += ep.steps + 1
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, out)
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
-    return out
+    return Path(out)
 
 
 def record_episodes(task: "str | os.PathLike | task_lib.Task", policy: "str | Policy", episodes: int,
