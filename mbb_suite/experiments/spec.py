@@ -388,23 +388,20 @@ def recorded_identity(run_dir: "str | Path") -> "str | None":
     return recorded_identity_of(config)
 
 
-_YAML_TABLES: dict = {}   # path -> ((mtime_ns, size), parsed table): a study resolves hundreds of cells
-
-
 def _yaml_hyperparameters(algo: str, env_id: str) -> dict:
-    """The rl-zoo-style hyper-parameters of ``baselines/<algo>.yml`` for ``env_id`` (the file is parsed
-    once per content stamp, i.e. again whenever its modification time or size changes; a deep copy is
-    returned)."""
+    """The rl-zoo-style hyper-parameters of ``baselines/<algo>.yml`` for ``env_id`` (the file parsed once per
+    content stamp: :func:`mbb_suite.io.stamped.parsed`)."""
+    from mbb_suite.io.stamped import parsed
+
     path = data_dir("baselines") / f"{algo}.yml"
-    st = path.stat()
-    stamp = (st.st_mtime_ns, st.st_size)
-    cached = _YAML_TABLES.get(path)
-    if cached is None or cached[0] != stamp:
-        cached = _YAML_TABLES[path] = (stamp, yaml.safe_load(path.read_text()))
-    table = cached[1]
+    table = parsed(path, _parse_yaml)
     if env_id not in table:
         raise ValueError(f"{path}: no entry for {env_id!r} (have {sorted(table)})")
-    return copy.deepcopy(dict(table[env_id]))
+    return dict(table[env_id])
+
+
+def _parse_yaml(path: Path) -> dict:
+    return yaml.safe_load(path.read_text())
 
 
 def _applied(run: RunConfig, env_id: str, options: dict, total: int) -> dict:

@@ -3,7 +3,6 @@ apply ``--set key=value`` overrides, then validate (:mod:`mbb_suite.task.validat
 
 from __future__ import annotations
 
-import copy
 import json
 import tomllib
 from dataclasses import replace
@@ -139,24 +138,21 @@ def apply_overrides(raw: dict, overrides: "tuple[str, ...]", origin: Path) -> di
     return raw
 
 
-_PARSED: dict = {}   # resolved path -> ((mtime_ns, size), parsed table): a study loads each task file ~900 times
-
-
 def read_toml(path: Path, kind: str) -> dict:
     """Parse a TOML file; a missing file or bad syntax raises :class:`TaskError` naming the file. A file is
-    parsed once per content stamp (again whenever its modification time or size changes); each call gets
-    its own deep copy."""
+    parsed once per content stamp (:func:`mbb_suite.io.stamped.parsed`); each call gets its own copy."""
+    from mbb_suite.io.stamped import parsed
+
     if not path.is_file():
         raise TaskError(f"{path}: {kind} file not found")
-    st = path.stat()
-    key, stamp = path.resolve(), (st.st_mtime_ns, st.st_size)
-    cached = _PARSED.get(key)
-    if cached is None or cached[0] != stamp:
-        try:
-            cached = _PARSED[key] = (stamp, tomllib.loads(path.read_text()))
-        except tomllib.TOMLDecodeError as exc:
-            raise TaskError(f"{path}: not valid TOML: {exc}") from exc
-    return copy.deepcopy(cached[1])
+    try:
+        return parsed(path, _parse_toml)
+    except tomllib.TOMLDecodeError as exc:
+        raise TaskError(f"{path}: not valid TOML: {exc}") from exc
+
+
+def _parse_toml(path: Path) -> dict:
+    return tomllib.loads(path.read_text())
 
 
 def _finish(path: Path, raw: dict, overrides: tuple[str, ...]) -> Task:

@@ -34,7 +34,6 @@ checksums existed) is loaded with a ``UserWarning`` asking to re-save it.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import math
@@ -218,16 +217,16 @@ def read_metadata(path: "str | Path") -> dict:
 
         return vi.read_npz_artifact(path)[1]
     if path.suffix == ".pt":
-        st = path.stat()
-        key, stamp = path.resolve(), (st.st_mtime_ns, st.st_size)
-        cached = _PT_METADATA.get(key)
-        if cached is None or cached[0] != stamp:   # read and verified once per content stamp
-            cached = _PT_METADATA[key] = (stamp, _read_pt(path)["metadata"])
-        return copy.deepcopy(cached[1])
+        from mbb_suite.io.stamped import parsed
+
+        return parsed(path, _pt_metadata)   # read and verified once per content stamp
     raise ValueError(f"{path}: unknown V^M artifact type {path.suffix!r} (expected .npz or .pt)")
 
 
-_PT_METADATA: dict = {}   # resolved path -> ((mtime_ns, size), metadata): resolving a study reads each V^M ~100 times
+def _pt_metadata(path: Path) -> dict:
+    return _read_pt(path)["metadata"]
+
+
 
 
 def _artifact_task(metadata: dict, path: Path, task) -> task_lib.Task:
