@@ -111,6 +111,32 @@ def test_bad_study_files_name_the_field(tmp_path):
             ablations.load_study(path)
 
 
+def test_an_item_with_seeds_of_its_own(tmp_path):
+    """A headline item trains more seeds than the study (D8: 10); ``--seeds N`` continues each item's seeds
+    past the last with the next integers; a quick run takes each item's first."""
+    path = tmp_path / "study.toml"
+    path.write_text(SMALL.replace('name = "A"\n', 'name = "A"\nseeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]\n'))
+    study = ablations.load_study(path)
+    assert study.item("A").seeds == tuple(range(10)) and study.item("S").seeds is None
+
+    def seeds(**kw):
+        return {name: [s.seed for s in per["vi-fixed"]] for name, per in ablations.cells(study, tmp_path, **kw).items()}
+
+    assert seeds() == {"S": [0, 1, 2, 3, 4], "A": list(range(10)), "B": [0, 1, 2, 3, 4]}
+    assert seeds(seeds=3) == {"S": [0, 1, 2], "A": [0, 1, 2], "B": [0, 1, 2]}
+    assert seeds(seeds=7)["S"] == list(range(7)) and seeds(seeds=7)["A"] == list(range(7))
+    assert seeds(quick=True) == {"S": [0], "A": [0], "B": [0]}
+    assert seeds(seeds=(2, 5)) == {"S": [2, 5], "A": [2, 5], "B": [2, 5]}
+    # the CLI's --seeds is that N
+    path.write_text(SMALL.replace("seeds = [0, 1, 2, 3, 4]", "seeds = [3, 5]"))
+    assert [s.seed for s in ablations.cells(ablations.load_study(path), tmp_path, seeds=4)["S"]["baseline"]] == [3, 5, 6, 7]
+    for text, word in ((SMALL.replace('name = "A"\n', 'name = "A"\nseeds = [1, 1]\n'), r"items\[1\].seeds.*listed twice"),
+                       (SMALL.replace('name = "A"\n', 'name = "A"\nseeds = 10\n'), r"items\[1\].seeds.*list")):
+        path.write_text(text)
+        with pytest.raises(TaskError, match=word):
+            ablations.load_study(path)
+
+
 def test_iqm_and_bootstrap():
     assert ablations.iqm([0.0, 1.0, 2.0, 3.0, 100.0]) == pytest.approx(2.0)   # the middle three
     rng = np.random.default_rng(0)

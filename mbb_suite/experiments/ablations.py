@@ -67,6 +67,7 @@ class Item:
     compare: str | None = None     # the item whose effect this one is compared with
     overrides: dict = field(default_factory=dict)
     vm: str | None = None          # the MBB arm's V^M artifact (resolved path) in place of the task's default
+    seeds: tuple[int, ...] | None = None   # the item's own seeds (a headline item at 10), else the study's
 
 
 @dataclass(frozen=True)
@@ -104,10 +105,7 @@ def load_study(path: "str | Path") -> Study:
     path = Path(path)
     r = _Reader(path, read_toml(path, "ablation study"), "")
     name = r.string("name", path.stem)
-    seeds = r._raw("seeds")
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
-                                                          for s in seeds):
-        raise r.error("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
+    seeds = _seed_list(r, r._raw("seeds"))
     lam = r.number("lam", 0.95)
     eval_every = r.integer("eval_every", 10240, positive=True)
     ghost = r._raw("ghost_critic", False)
@@ -152,6 +150,7 @@ def load_study(path: "str | Path") -> Study:
         if not isinstance(overrides, dict):
             raise t.error("overrides", f"expected a table of PPO hyper-parameters, got {overrides!r}")
         vm = t.string("vm", None) if "vm" in t.table else None
+        own_seeds = _seed_list(t, t._raw("seeds")) if "seeds" in t.table else None
         if vm is not None:   # relative to the study file's folder (baselines/ for the shipped study)
             vm = str(Path(vm) if Path(vm).is_absolute() else Path(path).parent / vm)
             if not Path(vm).is_file():
@@ -159,7 +158,7 @@ def load_study(path: "str | Path") -> Study:
         item = Item(item_name, group, kind, t.string("label", item_name), t.string("task"), tuple(sets),
                     t.string("protocol", "fair"), dict(options) if isinstance(options, dict) else options,
                     t.number("lam", lam), t.string("compare", None) if "compare" in t.table else None,
-                    dict(overrides), vm)
+                    dict(overrides), vm, own_seeds)
         t.done()
         try:
             cfg = RunConfig(task=item.task, task_set=item.task_set, algo=groups[group].algo, lam=item.lam,
@@ -191,6 +190,34 @@ def load_study(path: "str | Path") -> Study:
     return study
 
 
+def _seed_list(reader, seeds) -> tuple[int, ...]:
+    """A ``seeds`` field: a non-empty list of distinct integers >= 0."""
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                          for s in seeds):
+        raise reader.error("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise reader.error("seeds", f"seed {next(s for s in seeds if seeds.count(s) > 1)} is listed twice")
+    return tuple(seeds)
+
+
+def item_seeds(study: Study, item: Item, seeds: "int | tuple[int, ...] | None" = None,
+               quick: bool = False) -> tuple[int, ...]:
+    """The seeds an item trains and reports: its own ``seeds`` where it has them, else the study's (the
+    first one with ``quick``). ``seeds`` an int N: the first N of those, continued past the last with the
+    next integers (``--seeds 10`` on the 5-seed study: seeds 0-9; on a 10-seed item: its 10); a tuple:
+    exactly those."""
+    if seeds is not None and not isinstance(seeds, int):
+        return tuple(seeds)
+    base = item.seeds or study.seeds
+    if seeds is None:
+        return base[:1] if quick else base
+    out, following = list(base[:seeds]), max(base) + 1
+    while len(out) < seeds:
+        out.append(following)
+        following += 1
+    return tuple(out)
+
+
 def compared_with(study: Study, item: Item) -> Item | None:
     """The item whose effect ``item``'s is compared with (None for start and full items)."""
     if item.compare is not None:
@@ -218,9 +245,9 @@ def _own_folder(item: Item, variant: str) -> bool:
 
 
 def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: int | None = None,
-          seeds: "tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None, engine: str = "sb3") -> dict:
-    """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items; ``engine``:
-    ``batched``: PPO and TD3 groups alike): every cell resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
+          seeds: "int | tuple[int, ...] | None" = None, only: "tuple[str, ...] | None" = None, engine: str = "sb3") -> dict:
+    """``{item name: {variant: [CellSpec per seed]}}`` of the study (``only``: these items; ``seeds``: see
+    :func:`item_seeds`; ``engine``: ``batched``: PPO and TD3 groups alike): every cell resolved once (:func:`mbb_suite.experiments.spec.resolve`; a cell shared by items once)."""
     from mbb_suite.experiments.spec import RunConfig, resolve
 
     resolved: dict = {}
@@ -239,7 +266,7 @@ def cells(study: Study, results: "str | Path", quick: bool = False, timesteps: i
         group = study.groups[item.group]
         steps = QUICK["timesteps"][group.algo] if quick else (timesteps or group.timesteps)
         overrides = {**item.overrides, **(QUICK["overrides"][group.algo] if quick else {})}
-        chosen_seeds = seeds or (study.seeds[:1] if quick else study.seeds)
+        chosen_seeds = item_seeds(study, item, seeds, quick)
         table[item.name] = {
             variant: [spec(task=item.task, task_set=item.task_set, algo=group.algo, variant=variant,
                            lam=item.lam if group.algo == "ppo" else 1.0, seed=seed, timesteps=steps,
@@ -438,7 +465,8 @@ def add_ablations_parser(subparsers) -> None:
     p.add_argument("--quick", action="store_true", help="one seed, 512 steps: the pipeline in minutes")
     p.add_argument("--items", default=None, help="comma-separated item names (default: every item)")
     p.add_argument("--timesteps", type=int, help="override every group's budget")
-    p.add_argument("--seeds", type=int, help="the first N seeds of the study")
+    p.add_argument("--seeds", type=int, help="the first N seeds of each item (its own `seeds`, else the "
+                   "study's), continued past the last with the next integers (10: seeds 0-9)")
     p.add_argument("--workers", type=int, help="parallel cells (default: all cores)")
     p.add_argument("--engine", choices=["sb3", "batched"], default="sb3",
                    help="sb3 (default) | batched: each arm's seeds as one batch (PPO and TD3)")
@@ -462,7 +490,7 @@ def _run_ablations(args) -> int:
     study = load_study(args.study or data_dir("baselines") / "ablations.toml")
     check_int("--timesteps", args.timesteps, 1, optional=True)
     check_int("--seeds", args.seeds, 1, optional=True)
-    seeds = study.seeds[:args.seeds] if args.seeds else None
+    seeds = args.seeds
     only = tuple(s.strip() for s in args.items.split(",") if s.strip()) if args.items else None
     for name in only or ():
         study.item(name)

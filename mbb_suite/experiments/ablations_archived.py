@@ -282,7 +282,7 @@ def _run(args, train) -> int:
     for name in only or ():
         study.item(name)
     result = rebuild(study, args.results, args.engine, args.archive, only=only, quick=args.quick,
-                     timesteps=args.timesteps, seeds=study.seeds[:args.seeds] if args.seeds else None)
+                     timesteps=args.timesteps, seeds=args.seeds)
     print(describe(result))
     print(f"wrote {Path(args.results) / 'figures' / result['stem']}.csv/.md/.png ({len(result['rows'])} rows)")
     return 0
