@@ -290,7 +290,7 @@ def test_the_ledger_keeps_finished_seeds_when_their_cells_are_gone(tmp_path):
     again = {(r["item"], r["arm"]): r for r in ablations.report(study, results)}
     _same_table(first, again)
     assert again[("S", "baseline")]["archived"] == 5 and again[("A", "vi-fixed")]["archived"] == 5
-    assert "5/5 (5 archived)" in (results / "figures" / "ablations.md").read_text()
+    assert "5/5 (5 from a ledger)" in (results / "figures" / "ablations.md").read_text()
     assert len(ablations.read_ledger(ledger_path)) == 20          # rewritten: nothing lost
 
     # another machine, no cells at all: the shipped ledger alone gives the same table

@@ -44,7 +44,7 @@ def markdown(study, rows: list[dict]) -> str:
             traps = f"{r['trap_per_seed'] or '—'} | " if trap else ""
             cuts = f"{r['kl_cut_per_seed'] or '—'} | " if kl else ""
             archived = (" (earlier table)" if r.get("source") == "table"
-                        else f" ({r['archived']} archived)" if r.get("archived") else "")
+                        else f" ({r['archived']} from a ledger)" if r.get("archived") else "")
             lines.append(f"| {r['item']} | {r['label']} | {r['arm']} | {r['seeds']}/{r['of']}{archived} | "
                          f"{r['success_per_seed'] or '—'} | {traps}{_ci(r['success_iqm'], r['success_lo'], r['success_hi'])} | "
                          f"{_ci(r['return_iqm'], r['return_lo'], r['return_hi'], 0)} | {r['positive_from'] or '—'} | "
