@@ -53,7 +53,9 @@ def test_the_shipped_study_reads_and_shares_cells(tmp_path):
         if item.kind in ("add", "leave-one-out"):
             assert ablations.compared_with(study, item) is not None
     table = ablations.cells(study, tmp_path)
-    assert all(len(cfgs) == 5 for per in table.values() for cfgs in per.values())
+    assert all([s.seed for s in cfgs] == list(study.item(name).seeds or range(5))
+               for name, per in table.items() for cfgs in per.values())
+    assert len(table["Cfull"]["vi-fixed"]) == 10                           # a headline item: 10 seeds (D8)
     # the baseline of "- the reference's V^M" is the full item's baseline: one cell, trained once
     assert table["C-vm"]["baseline"][0].run_dir == table["Cfull"]["baseline"][0].run_dir
     assert table["C-vm"]["vi-fixed"][0].run_dir != table["Cfull"]["vi-fixed"][0].run_dir
