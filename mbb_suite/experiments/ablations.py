@@ -43,6 +43,7 @@ from mbb_suite import task as task_lib
 from mbb_suite.io.atomic import write_text
 from mbb_suite.io.checks import UserError, check_int
 from mbb_suite.experiments.ablations_table import markdown, plot
+from mbb_suite.experiments.ablations_stats import BOOTSTRAP, bootstrap_ci, effect_ci, iqm  # noqa: F401 (the API)
 from mbb_suite.experiments.ledger import (ledger_cell, ledger_paths, own_ledger, read_ledger, read_ledgers, read_table,
                                           recorded, seed_result, write_ledger, write_table)
 from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
@@ -50,7 +51,6 @@ from mbb_suite.task import TaskError, _Reader, parse_override, read_toml
 KINDS = ("start", "add", "full", "leave-one-out")
 QUICK = {"timesteps": {"ppo": 512, "td3": 1000}, "overrides": {"ppo": {"n_steps": 256, "batch_size": 64},
                                          "td3": {"learning_starts": 256, "batch_size": 64}}}
-BOOTSTRAP = 2000
 
 
 @dataclass(frozen=True)
@@ -300,34 +300,6 @@ def run(study: Study, results: "str | Path", *, quick: bool = False, timesteps: 
         print(f"{len(held)} cells are in a ledger: not trained again (--retrain trains them)", flush=True)
     backend = "inline" if workers == 1 else "local"
     return run_cells(list(unique.values()), study.name, backend, workers, progress=progress, batch=batch)
-
-
-def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle half, ``scipy.stats.trim_mean(x, 0.25)`` computed as
-    scipy does (the same partition and mean, so the same bits) without its per-call overhead (~30x: the
-    bootstrap calls it tens of thousands of times per report)."""
-    a = np.asarray(values, dtype=float).ravel()
-    if a.size == 0:
-        return math.nan
-    low = int(0.25 * a.size)
-    high = a.size - low
-    return float(np.mean(np.partition(a, (low, high - 1))[low:high]))
-
-
-def bootstrap_ci(values: np.ndarray, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
-    values = np.asarray(values, dtype=float)
-    if len(values) < 2:
-        return (math.nan, math.nan)
-    stats = [iqm(rng.choice(values, len(values))) for _ in range(n)]
-    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
-
-
-def effect_ci(mbb: np.ndarray, base: np.ndarray, rng: np.random.Generator, n: int = BOOTSTRAP) -> tuple[float, float]:
-    """95 % CI of IQM(mbb) - IQM(base), each arm's seeds resampled on their own (stratified by arm)."""
-    if len(mbb) < 2 or len(base) < 2:
-        return (math.nan, math.nan)
-    stats = [iqm(rng.choice(mbb, len(mbb))) - iqm(rng.choice(base, len(base))) for _ in range(n)]
-    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
 @dataclass
