@@ -211,11 +211,8 @@ def item_seeds(study: Study, item: Item, seeds: "int | tuple[int, ...] | None" =
     base = item.seeds or study.seeds
     if seeds is None:
         return base[:1] if quick else base
-    out, following = list(base[:seeds]), max(base) + 1
-    while len(out) < seeds:
-        out.append(following)
-        following += 1
-    return tuple(out)
+    first = base[:seeds]
+    return first + tuple(range(max(base) + 1, max(base) + 1 + seeds - len(first)))
 
 
 def compared_with(study: Study, item: Item) -> Item | None:
